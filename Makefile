@@ -1,0 +1,31 @@
+# Two commands for a newcomer on a machine with only python3:
+#   make run    creates .venv, installs the project, runs the main job
+#   make test   creates .venv, installs the project with dev extras, runs the tests
+PYTHON ?= python3
+VENV   ?= .venv
+BIN    := $(VENV)/bin
+CONFIG ?= configs/default.yaml
+
+.PHONY: run test lint bench clean
+
+$(BIN)/atlas-cueing: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	touch $@
+
+run: $(BIN)/atlas-cueing
+	$(BIN)/atlas-cueing kinematics report $(CONFIG)
+
+test: $(BIN)/atlas-cueing
+	$(BIN)/python -m pytest -q
+
+lint: $(BIN)/atlas-cueing
+	$(BIN)/ruff check atlas_cueing services tests
+	$(BIN)/mypy
+
+bench: $(BIN)/atlas-cueing
+	$(BIN)/atlas-cueing bench --json
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -1,0 +1,258 @@
+"""One pydantic model for a whole Atlas platform.
+
+YAML on disk, JSON over REST and Zenoh: the same model and the same validation. SI units
+inside; names carry units where they could be misread (``_deg`` angles are converted to
+radians by the code that uses them, never stored twice).
+
+Frames (stated once, kept everywhere; see ``atlas_cueing.frames``): platform frame W at the
+sphere centre with the gantry at home, x forward, y right, z down.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+PositiveVec3 = Annotated[list[Annotated[float, Field(gt=0, allow_inf_nan=False)]], Field(min_length=3, max_length=3)]
+
+#: Relative tolerance for "on a common sphere" and "tangent" checks of explicit wheels.
+GEOMETRY_RTOL = 1e-6
+
+
+class _Model(BaseModel):
+    """Base: unknown keys are refused (a typo must not silently fall back to a default)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, validate_assignment=True)
+
+
+class RingGeometry(_Model):
+    """The paper's layout (Eq. 8-9): n wheels on one latitude circle of the sphere.
+
+    Contact points R_k = [cos b_k r1x, -sin b_k r1x, r1z] and rim directions
+    u_k = [-sin b_k, -cos b_k, 0], in the platform frame W.
+    """
+
+    beta_deg: list[float] = Field(default_factory=lambda: [0.0, 120.0, 240.0], min_length=3)
+    r1x: float = Field(description="R1X [m]: horizontal distance of the contacts from the sphere axis")
+    r1z: float = Field(description="R1Z [m]: height of the contact circle (z down: negative is above)")
+    rz: float = Field(ge=0, description="r_z [m]: wheel radius")
+    roller_angle_deg: float = Field(
+        default=90.0, ge=0, le=90, description="roller axis angle to the wheel axis [deg]; 90 is an omni-wheel"
+    )
+
+
+class WheelSpec(_Model):
+    """One wheel placed anywhere: its contact point, rim drive direction, radius, rollers."""
+
+    contact: Vec3 = Field(description="contact point on the sphere, in W [m]")
+    drive: Vec3 = Field(description="rim velocity direction at the contact for a positive wheel speed, in W")
+    radius: float = Field(ge=0, description="wheel radius [m]")
+    roller_angle_deg: float = Field(default=90.0, ge=0, le=90)
+
+
+class GeometryConfig(_Model):
+    """Sphere/wheel geometry, in exactly one of two forms: ``ring`` or ``wheels``."""
+
+    ring: RingGeometry | None = None
+    wheels: list[WheelSpec] | None = None
+
+    @model_validator(mode="after")
+    def _one_form(self) -> GeometryConfig:
+        if (self.ring is None) == (self.wheels is None):
+            raise ValueError("give exactly one of 'ring' or 'wheels'")
+        if self.wheels is not None:
+            _check_wheels(self.wheels)
+        return self
+
+    @property
+    def n_wheels(self) -> int:
+        return len(self.ring.beta_deg) if self.ring is not None else len(self.wheels or [])
+
+
+def _check_wheels(wheels: list[WheelSpec]) -> None:
+    if len(wheels) < 3:
+        raise ValueError(f"need at least 3 wheels to drive three rotational DOF, got {len(wheels)}")
+    radii = [float(np.linalg.norm(w.contact)) for w in wheels]
+    ref = radii[0]
+    for k, (w, rho) in enumerate(zip(wheels, radii, strict=True)):
+        if abs(rho - ref) > GEOMETRY_RTOL * max(ref, 1e-12) + 1e-12:
+            raise ValueError(
+                f"wheels[{k}]: contact {w.contact} is at {rho:.6g} m from the centre, not on the common "
+                f"sphere of radius {ref:.6g} m set by wheels[0]"
+            )
+        d = np.asarray(w.drive, dtype=float)
+        dn = float(np.linalg.norm(d))
+        if dn == 0.0:
+            raise ValueError(f"wheels[{k}]: drive direction is the zero vector")
+        if rho > 0:
+            normal_part = abs(float(d @ np.asarray(w.contact)) / (dn * rho))
+            if normal_part > GEOMETRY_RTOL:
+                raise ValueError(
+                    f"wheels[{k}]: drive {w.drive} is not tangent to the sphere at contact {w.contact} "
+                    f"(cosine to the normal {normal_part:.3g}; must be 0)"
+                )
+
+
+class AxisLimits(_Model):
+    """Gantry limits per axis x, y, z of W (symmetric about home)."""
+
+    position_m: PositiveVec3 = Field(default_factory=lambda: [1.0, 1.0, 0.5])
+    velocity_m_s: PositiveVec3 = Field(default_factory=lambda: [1.2, 1.2, 0.8])
+    acceleration_m_s2: PositiveVec3 = Field(default_factory=lambda: [6.0, 6.0, 5.0])
+    jerk_m_s3: PositiveVec3 = Field(default_factory=lambda: [60.0, 60.0, 50.0])
+
+
+class GantryConfig(_Model):
+    limits: AxisLimits = Field(default_factory=AxisLimits)
+    #: Tracking gains of the workspace manager: desired (p, v) errors to acceleration.
+    track_wn_rad_s: float = Field(default=8.0, gt=0)
+
+
+class TranslationalWashout(_Model):
+    """Translational channel: scaled specific force -> W -> + g -> high-pass -> gantry."""
+
+    gain: Vec3 = Field(default_factory=lambda: [0.6, 0.6, 0.5])
+    hp_wn_rad_s: PositiveVec3 = Field(default_factory=lambda: [0.8, 1.0, 1.0])
+    hp_zeta: PositiveVec3 = Field(default_factory=lambda: [1.0, 1.0, 1.0])
+    #: Extra first-order high-pass break [rad/s] making the channel 3rd order, so that a
+    #: sustained acceleration leaves the gantry at home, not at a/wn^2 from it.
+    hp_break_rad_s: PositiveVec3 = Field(default_factory=lambda: [0.2, 0.2, 0.2])
+
+
+class TiltCoordination(_Model):
+    """Low-frequency specific force reproduced by tilting gravity into the cockpit."""
+
+    gain: float = Field(default=1.0, ge=0, le=1.5, description="gain on the sustained specific force")
+    lp_wn_rad_s: float = Field(default=2.0, gt=0)
+    lp_zeta: float = Field(default=1.0, gt=0)
+    rate_limit_deg_s: float = Field(default=3.0, gt=0, le=90)
+    #: Convergence gain of the SO(3) tilt law [1/s] before the rate limit.
+    convergence_1_s: float = Field(default=2.0, gt=0)
+    #: Largest tilt of the classical (small-angle) mode [deg].
+    classical_max_deg: float = Field(default=30.0, gt=0, lt=90)
+
+
+class RotationalWashout(_Model):
+    gain: Vec3 = Field(default_factory=lambda: [1.0, 1.0, 1.0])
+    hp_wn_rad_s: PositiveVec3 = Field(default_factory=lambda: [1.0, 0.8, 1.0])
+    hp_zeta: PositiveVec3 = Field(default_factory=lambda: [1.0, 1.0, 1.0])
+
+
+class CueingConfig(_Model):
+    mode: Literal["classical", "unlimited", "attitude"] = "unlimited"
+    translational: TranslationalWashout = Field(default_factory=TranslationalWashout)
+    tilt: TiltCoordination = Field(default_factory=TiltCoordination)
+    rotational: RotationalWashout = Field(default_factory=RotationalWashout)
+    #: Discretisation of every washout filter (python-control c2d method); Tustin is
+    #: pre-warped at each filter's natural frequency.
+    discretisation: Literal["tustin", "zoh", "foh"] = "tustin"
+
+
+class ConditioningConfig(_Model):
+    """Kalman conditioning of irregular, low-rate vehicle input before the fixed-rate loop."""
+
+    #: White-jerk process noise spectral density per channel kind.
+    process_noise_force: float = Field(default=50.0, gt=0, description="[(m/s^3)^2 / Hz]")
+    process_noise_rate: float = Field(default=5.0, gt=0, description="[(rad/s^2)^2 / Hz]")
+    measurement_noise_force: float = Field(default=0.01, gt=0, description="[(m/s^2)^2]")
+    measurement_noise_rate: float = Field(default=1e-4, gt=0, description="[(rad/s)^2]")
+    #: Longest prediction horizon before the input is held (a dropped sample is bridged).
+    max_extrapolation_s: float = Field(default=0.1, gt=0)
+
+
+class RatesConfig(_Model):
+    control_hz: float = Field(default=1000.0, ge=10, le=10000)
+
+
+class CanalModel(_Model):
+    tL_s: Vec3 = Field(default_factory=lambda: [6.1, 5.3, 10.2])
+    tS_s: float = Field(default=0.1, gt=0)
+    tA_s: float = Field(default=30.0, gt=0)
+    threshold_deg_s: float = Field(default=2.0, ge=0)
+
+
+class OtolithModel(_Model):
+    K: float = Field(default=0.4, gt=0)
+    tL_s: float = Field(default=5.33, gt=0)
+    tS_s: float = Field(default=0.66, gt=0)
+    tA_s: float = Field(default=13.2, gt=0)
+    threshold_m_s2: float = Field(default=0.17, ge=0)
+
+
+class PerceptionConfig(_Model):
+    canal: CanalModel = Field(default_factory=CanalModel)
+    otolith: OtolithModel = Field(default_factory=OtolithModel)
+
+
+class PlatformConfig(_Model):
+    """A whole Atlas platform. Sections are added by later features; unknown keys refused."""
+
+    platform_id: str = Field(default="atlas1", pattern=r"^[A-Za-z0-9_\-]{1,64}$")
+    geometry: GeometryConfig
+    gantry: GantryConfig = Field(default_factory=GantryConfig)
+    cueing: CueingConfig = Field(default_factory=CueingConfig)
+    conditioning: ConditioningConfig = Field(default_factory=ConditioningConfig)
+    rates: RatesConfig = Field(default_factory=RatesConfig)
+    perception: PerceptionConfig = Field(default_factory=PerceptionConfig)
+
+    @model_validator(mode="after")
+    def _filters_below_nyquist(self) -> PlatformConfig:
+        nyq = math.pi * self.rates.control_hz  # [rad/s]
+        c = self.cueing
+        wns = [*c.translational.hp_wn_rad_s, *c.translational.hp_break_rad_s, c.tilt.lp_wn_rad_s,
+               *c.rotational.hp_wn_rad_s]
+        if max(wns) >= 0.5 * nyq:
+            raise ValueError(
+                f"cueing: a filter frequency {max(wns):.3g} rad/s is not below half the Nyquist "
+                f"frequency {0.5 * nyq:.3g} rad/s of rates.control_hz={self.rates.control_hz}"
+            )
+        return self
+
+
+class ConfigError(ValueError):
+    """A config that cannot be used; the message names the field and the reason."""
+
+
+def format_validation_error(err: ValidationError) -> str:
+    lines = []
+    for e in err.errors():
+        loc = ".".join(str(p) for p in e["loc"]) or "(top level)"
+        msg = e["msg"].removeprefix("Value error, ")
+        lines.append(f"{loc}: {msg}")
+    return "\n".join(lines)
+
+
+def parse_config(data: Any, source: str = "config") -> PlatformConfig:
+    """Validate a decoded mapping (from YAML or JSON) into a :class:`PlatformConfig`."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: expected a mapping at the top level, got {type(data).__name__}")
+    try:
+        return PlatformConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(f"{source}: invalid config\n{format_validation_error(err)}") from None
+
+
+def load_config(path: str | Path) -> PlatformConfig:
+    """Load and validate a platform config from a YAML file."""
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as err:
+        raise ConfigError(f"{p}: cannot read: {err.strerror}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{p}: not valid YAML: {err}") from None
+    return parse_config(data, str(p))
+
+
+def default_config() -> PlatformConfig:
+    """The embedded default platform (the same file as ``configs/default.yaml``)."""
+    here = Path(__file__).with_name("data") / "default.yaml"
+    return load_config(here)

@@ -1,0 +1,1 @@
+../atlas_cueing/data/default.yaml

@@ -1,0 +1,31 @@
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_CONFIG = ROOT / "configs" / "default.yaml"
+
+
+def run_cli(*args: str, cwd: Path | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
+    """Run the installed console script as a user would."""
+    exe = Path(sys.executable).with_name("atlas-cueing")
+    cmd = [str(exe), *args] if exe.exists() else [sys.executable, "-m", "atlas_cueing.cli", *args]
+    return subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, timeout=timeout,
+                          env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+@pytest.fixture
+def paper45_yaml(tmp_path: Path) -> Path:
+    """The KINEMATICS.md reference case: R1X = cos 45, R1Z = -sin 45, r_z = 0.1 m."""
+    p = tmp_path / "p45.yaml"
+    p.write_text(
+        "geometry:\n  ring:\n    beta_deg: [0, 120, 240]\n"
+        f"    r1x: {math.cos(math.pi / 4)!r}\n    r1z: {-math.sin(math.pi / 4)!r}\n    rz: 0.1\n"
+    )
+    return p
