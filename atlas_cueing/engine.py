@@ -1,0 +1,139 @@
+"""The cueing engine: conditioning + washout + exact kinematics, streaming or batch.
+
+Streaming (a live stage): :meth:`CueingEngine.push` a vehicle sample whenever one arrives,
+:meth:`CueingEngine.tick` once per control period. Batch (replay of a recording):
+:func:`replay`. Both run the same compiled tick and agree to 1e-9.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from .conditioning import SEG_LEN, SEG_T, InputConditioner, condition_all, noise_vectors, sample_segment
+from .config import PlatformConfig
+from .kinematics import geometry_from_config
+from .washout import ATTITUDE, C_WHEELS, N_STATE, P_MODE, WashoutDesign, design, washout_tick
+
+
+@dataclass
+class VehicleRecording:
+    """Vehicle motion samples (irregular times allowed).
+
+    t: (m,) [s] strictly increasing; f_B: (m, 3) specific force [m/s^2] in body axes
+    (x fwd, y right, z down; level flight f_z = -9.80665); w_B: (m, 3) body rates [rad/s];
+    q_NB: (m, 4) attitude, scalar first (identity where not given).
+    """
+
+    t: np.ndarray
+    f_B: np.ndarray
+    w_B: np.ndarray
+    q_NB: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.t.shape[0])
+
+
+@njit(cache=True)
+def _tick(seg: np.ndarray, tau: float, u: np.ndarray, st: np.ndarray, fb: np.ndarray, fa: np.ndarray,
+          fz: np.ndarray, prm: np.ndarray, G: np.ndarray, out: np.ndarray) -> None:
+    sample_segment(seg, tau, u, prm[P_MODE] == ATTITUDE)
+    washout_tick(u[0:3], u[3:6], u[6:10], st, fb, fa, fz, prm, G, out)
+
+
+@njit(cache=True)
+def _run(segs: np.ndarray, t0: float, n_ticks: int, dt: float, st: np.ndarray, fb: np.ndarray,
+         fa: np.ndarray, fz: np.ndarray, prm: np.ndarray, G: np.ndarray, n_out: int) -> np.ndarray:
+    out = np.empty((n_ticks, 1 + n_out))
+    u = np.empty(10)
+    j = 0
+    m = segs.shape[0]
+    for k in range(n_ticks):
+        tau = t0 + k * dt
+        while j + 1 < m and segs[j + 1, SEG_T] <= tau + 1e-12:
+            j += 1
+        out[k, 0] = tau
+        _tick(segs[j], tau, u, st, fb, fa, fz, prm, G, out[k, 1:])
+    return out
+
+
+class CueingEngine:
+    """One platform's cueing: holds the filter and limiter state between ticks."""
+
+    def __init__(self, cfg: PlatformConfig) -> None:
+        self.cfg = cfg
+        self.geometry = geometry_from_config(cfg.geometry)
+        self.G = np.ascontiguousarray(self.geometry.G)
+        self.design: WashoutDesign = design(cfg)
+        self.dt = self.design.dt
+        self.n_out = C_WHEELS + self.geometry.n
+        self.reset()
+
+    def reset(self) -> None:
+        self.st = np.zeros(N_STATE)
+        self.fz = np.zeros((self.design.fb.shape[0], self.design.fb.shape[1] - 1))
+        self.conditioner = InputConditioner(self.cfg.conditioning, self.dt)
+        self._u = np.empty(10)
+        self.out = np.zeros(self.n_out)
+
+    @property
+    def has_input(self) -> bool:
+        return self.conditioner.samples > 0
+
+    def push(self, t: float, f_B: np.ndarray, w_B: np.ndarray, q_NB: np.ndarray | None = None) -> None:
+        """A vehicle sample at vehicle time t [s]."""
+        q = np.array([1.0, 0.0, 0.0, 0.0]) if q_NB is None else q_NB
+        self.conditioner.update(t, np.concatenate([f_B, w_B]), q)
+
+    def tick(self, tau: float) -> np.ndarray:
+        """Motion command row for control time tau [s] (layout ``washout.COMMAND_FIELDS``
+        then wheel speeds); the returned array is reused by the next tick."""
+        d = self.design
+        _tick(self.conditioner.segment, tau, self._u, self.st, d.fb, d.fa, self.fz, d.prm, self.G, self.out)
+        return self.out
+
+    @property
+    def clamp_count(self) -> int:
+        """How often the last-resort position clamp acted (must stay 0)."""
+        from .washout import S_CLAMPS
+
+        return int(self.st[S_CLAMPS])
+
+
+def control_ticks(t_first: float, t_last: float, dt: float) -> int:
+    return int(np.floor((t_last - t_first) / dt + 1e-9)) + 1
+
+
+def replay(cfg: PlatformConfig, rec: VehicleRecording) -> np.ndarray:
+    """Batch: a whole recording to motion commands at the control rate.
+
+    Returns (N, 1 + 19 + n): t [s], then the command row of :meth:`CueingEngine.tick`.
+    """
+    eng = CueingEngine(cfg)
+    q, r = noise_vectors(cfg.conditioning)
+    z = np.ascontiguousarray(np.column_stack([rec.f_B, rec.w_B]))
+    segs = condition_all(np.ascontiguousarray(rec.t, dtype=float), z, np.ascontiguousarray(rec.q_NB), q, r,
+                         eng.dt, cfg.conditioning.max_extrapolation_s)
+    assert segs.shape[1] == SEG_LEN
+    n = control_ticks(float(rec.t[0]), float(rec.t[-1]), eng.dt)
+    d = eng.design
+    return _run(segs, float(rec.t[0]), n, eng.dt, eng.st, d.fb, d.fa, eng.fz, d.prm, eng.G, eng.n_out)
+
+
+def stream(cfg: PlatformConfig, rec: VehicleRecording) -> np.ndarray:
+    """The streaming path over a recording (a sample is pushed once control time reaches
+    it), for tests and for comparison with :func:`replay`."""
+    eng = CueingEngine(cfg)
+    n = control_ticks(float(rec.t[0]), float(rec.t[-1]), eng.dt)
+    out = np.empty((n, 1 + eng.n_out))
+    j = 0
+    for k in range(n):
+        tau = float(rec.t[0]) + k * eng.dt
+        while j < len(rec) and rec.t[j] <= tau + 1e-12:
+            eng.push(float(rec.t[j]), rec.f_B[j], rec.w_B[j], rec.q_NB[j])
+            j += 1
+        out[k, 0] = tau
+        out[k, 1:] = eng.tick(tau)
+    return out

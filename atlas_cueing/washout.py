@@ -1,0 +1,281 @@
+"""Motion-cueing (washout) for a platform with unlimited rotation: one compiled tick.
+
+Frames and conventions: ``atlas_cueing.frames`` (W and C are x forward, y right, z down;
+quaternions scalar first; q_WC rotates cockpit vectors into W). Inputs per tick are the
+vehicle's specific force f_B [m/s^2] and body rates w_B [rad/s] in body axes, and its
+attitude q_NB (used by ``attitude`` mode only).
+
+Modes (``cueing.mode``):
+
+* ``classical``: Reid & Nahon small-angle washout, the hexapod baseline. Tilt from the
+  low-passed specific force, theta = asin(k f_x / g), phi = -asin(k f_y / g), limited in
+  angle and rate; body rates high-passed and integrated to angles (yaw washes out).
+* ``unlimited`` (default): tilt coordination on SO(3). The cockpit turns so that "up" as
+  seen in the cockpit, d_C = q_WC^* (-z_W), moves onto the low-passed specific force
+  direction t_C at a rate min(k_c |angle|, tilt-rate limit), any attitude allowed,
+  inverted included. The body rate is split into the part about d_C (yaw about the
+  vertical: followed 1:1, it never tilts gravity) and the rest (high-passed: it tilts
+  gravity). No Euler angles.
+* ``attitude``: q_WC = q_NB, the sphere follows the vehicle 1:1.
+
+In every mode the gantry takes the rest: a_W = K_t (q_WC f_B q_WC^* + g_W), the
+acceleration that would make the cockpit's specific force equal the vehicle's, through a
+3rd-order high-pass whose position, velocity and acceleration outputs feed the workspace
+manager (``atlas_cueing.workspace``). Sphere rate Omega in W comes from the change of q_WC
+over the tick, so integrating Omega reproduces the attitude exactly; wheel speeds are the
+exact inverse kinematics omega = G Omega.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from . import filters as flt
+from .config import PlatformConfig
+from .frames import G0, qexp, qlog, qmul, qnormalize, qrotate, qrotate_inv, rotation_between
+from .workspace import limit_axis
+
+MODES = {"classical": 0, "unlimited": 1, "attitude": 2}
+CLASSICAL, UNLIMITED, ATTITUDE = 0, 1, 2
+
+# Filter bank slots (each axis i = 0, 1, 2 at slot + i)
+F_POS, F_VEL, F_ACC, F_TILT, F_RATE, F_ANG = 0, 3, 6, 9, 12, 15
+N_FILTERS = 18
+
+# Parameter vector
+P_DT, P_MODE, P_TILT_GAIN, P_TILT_RATE, P_TILT_K, P_TILT_MAX, P_KP, P_KV = range(8)
+P_POS, P_VEL, P_ACC, P_JERK, P_TGAIN, P_RGAIN = 8, 11, 14, 17, 20, 23
+N_PARAMS = 26
+
+# State vector
+S_Q, S_P, S_V, S_A, S_OM, S_TILT, S_INIT, S_CLAMPS = 0, 4, 7, 10, 13, 16, 18, 19
+N_STATE = 20
+
+# Command row: p(3) v(3) a(3) q_WC(4) Omega(3) Omega_dot(3) wheels(n)
+C_P, C_V, C_A, C_Q, C_OM, C_OMD, C_WHEELS = 0, 3, 6, 9, 13, 16, 19
+COMMAND_FIELDS = ("x", "y", "z", "vx", "vy", "vz", "ax", "ay", "az", "qw", "qx", "qy", "qz",
+                  "wx", "wy", "wz", "dwx", "dwy", "dwz")
+
+
+@dataclass(frozen=True)
+class WashoutDesign:
+    """The discrete filters and parameters of one config, ready for the compiled tick."""
+
+    dt: float
+    filters: dict[str, flt.DiscreteFilter]
+    fb: np.ndarray  # (N_FILTERS, MAX_ORDER + 1)
+    fa: np.ndarray
+    prm: np.ndarray  # (N_PARAMS,)
+
+
+def design(cfg: PlatformConfig) -> WashoutDesign:
+    """Design and discretise every washout filter of ``cfg`` at the control rate."""
+    c = cfg.cueing
+    dt = 1.0 / cfg.rates.control_hz
+    m = c.discretisation
+    tr, ti, ro = c.translational, c.tilt, c.rotational
+    fs: dict[str, flt.DiscreteFilter] = {}
+    slots: list[tuple[int, flt.DiscreteFilter]] = []
+    for i, ax in enumerate("xyz"):
+        hp = flt.highpass3(tr.hp_wn_rad_s[i], tr.hp_zeta[i], tr.hp_break_rad_s[i])
+        wn = tr.hp_wn_rad_s[i]
+        for slot, name, k in ((F_ACC, "acc", 0), (F_VEL, "vel", 1), (F_POS, "pos", 2)):
+            f = flt.discretise(flt.integrate(hp, k), dt, m, wn)
+            fs[f"translational_{name}_{ax}"] = f
+            slots.append((slot + i, f))
+        f = flt.discretise(flt.lowpass2(ti.lp_wn_rad_s, ti.lp_zeta), dt, m, ti.lp_wn_rad_s)
+        fs[f"tilt_lp_{ax}"] = f
+        slots.append((F_TILT + i, f))
+    for i, ax in enumerate(("roll", "pitch", "yaw")):
+        wn = ro.hp_wn_rad_s[i]
+        hp = flt.highpass2(wn, ro.hp_zeta[i])
+        f = flt.discretise(hp, dt, m, wn)
+        fs[f"rotational_rate_{ax}"] = f
+        slots.append((F_RATE + i, f))
+        f = flt.discretise(flt.integrate(hp, 1), dt, m, wn)
+        fs[f"rotational_angle_{ax}"] = f
+        slots.append((F_ANG + i, f))
+    fb = np.zeros((N_FILTERS, flt.MAX_ORDER + 1))
+    fa = np.zeros((N_FILTERS, flt.MAX_ORDER + 1))
+    for slot, f in slots:
+        fb[slot], fa[slot] = f.padded()
+
+    lim = cfg.gantry.limits
+    wn_t = cfg.gantry.track_wn_rad_s
+    prm = np.zeros(N_PARAMS)
+    prm[P_DT] = dt
+    prm[P_MODE] = MODES[c.mode]
+    prm[P_TILT_GAIN] = ti.gain
+    prm[P_TILT_RATE] = math.radians(ti.rate_limit_deg_s)
+    prm[P_TILT_K] = ti.convergence_1_s
+    prm[P_TILT_MAX] = math.radians(ti.classical_max_deg)
+    prm[P_KP] = wn_t**2
+    prm[P_KV] = 2.0 * wn_t
+    prm[P_POS:P_POS + 3] = lim.position_m
+    prm[P_VEL:P_VEL + 3] = lim.velocity_m_s
+    prm[P_ACC:P_ACC + 3] = lim.acceleration_m_s2
+    prm[P_JERK:P_JERK + 3] = lim.jerk_m_s3
+    prm[P_TGAIN:P_TGAIN + 3] = tr.gain
+    prm[P_RGAIN:P_RGAIN + 3] = ro.gain
+    return WashoutDesign(dt=dt, filters=fs, fb=fb, fa=fa, prm=prm)
+
+
+UP_C = (0.0, 0.0, -1.0)  # "up" in a level cockpit (z down)
+ROLL_AXIS = (1.0, 0.0, 0.0)  # the cockpit rolls over when the demand is exactly inverted
+
+
+@njit(cache=True)
+def _tilt_target(f0: float, f1: float, f2: float, k: float) -> tuple[float, float, float]:
+    """Unit direction the cockpit's "up" should take: the low-passed specific force,
+    blended towards level (-z_C) by 1 - k. In free fall (|f| ~ 0) there is no demand."""
+    n = math.sqrt(f0 * f0 + f1 * f1 + f2 * f2)
+    if n < 1e-6:
+        return UP_C
+    t0, t1, t2 = k * f0 / n, k * f1 / n, k * f2 / n - (1.0 - k)
+    tn = math.sqrt(t0 * t0 + t1 * t1 + t2 * t2)
+    if tn < 1e-9:
+        return UP_C
+    return (t0 / tn, t1 / tn, t2 / tn)
+
+
+@njit(cache=True)
+def _q_from_euler(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
+    """q = qz(psi) qy(theta) qx(phi), aerospace Z-Y-X (classical mode's small angles)."""
+    cr, sr = math.cos(0.5 * phi), math.sin(0.5 * phi)
+    cp, sp = math.cos(0.5 * theta), math.sin(0.5 * theta)
+    cy, sy = math.cos(0.5 * psi), math.sin(0.5 * psi)
+    return (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+
+
+@njit(cache=True)
+def _classical_tilt_target(fl: float, k: float, max_rad: float) -> float:
+    """Small-angle tilt [rad] whose gravity component gives k * fl: asin(k fl / g), limited."""
+    lim = math.sin(max_rad)
+    return math.asin(min(max(k * fl / G0, -lim), lim))
+
+
+@njit(cache=True)
+def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np.ndarray,
+                prm: np.ndarray) -> None:
+    """Start in steady state on the first input: no start-up transient, gantry at home."""
+    mode = int(prm[P_MODE])
+    for i in range(3):
+        flt.tdf2_steady(fb, fa, fz, F_TILT + i, f[i])
+    if mode == UNLIMITED:
+        # The cockpit starts already tilted onto the sustained specific force.
+        tgt = _tilt_target(f[0], f[1], f[2], prm[P_TILT_GAIN])
+        r = rotation_between(UP_C, tgt, ROLL_AXIS)
+        q = qexp((-r[0], -r[1], -r[2]))
+        d = qrotate_inv(q, UP_C)
+        wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
+        for i in range(3):
+            wp = w[i] - wd * d[i]
+            flt.tdf2_steady(fb, fa, fz, F_RATE + i, prm[P_RGAIN + i] * wp)
+    elif mode == CLASSICAL:
+        st[S_TILT] = -_classical_tilt_target(f[1], prm[P_TILT_GAIN], prm[P_TILT_MAX])
+        st[S_TILT + 1] = _classical_tilt_target(f[0], prm[P_TILT_GAIN], prm[P_TILT_MAX])
+        for i in range(3):
+            flt.tdf2_steady(fb, fa, fz, F_ANG + i, prm[P_RGAIN + i] * w[i])
+        q = _q_from_euler(st[S_TILT], st[S_TILT + 1], 0.0)
+    else:
+        q = (qv[0], qv[1], qv[2], qv[3])
+    for i in range(4):
+        st[S_Q + i] = q[i]
+    fW = qrotate(q, f)
+    for i in range(3):
+        u = prm[P_TGAIN + i] * (fW[i] + (G0 if i == 2 else 0.0))
+        for slot in (F_POS, F_VEL, F_ACC):
+            flt.tdf2_steady(fb, fa, fz, slot + i, u)
+    st[S_P:S_OM + 3] = 0.0
+    st[S_INIT] = 1.0
+
+
+@njit(cache=True)
+def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np.ndarray,
+                 prm: np.ndarray, G: np.ndarray, out: np.ndarray) -> None:
+    """One control tick: vehicle (f_B, w_B, q_NB) -> motion command row ``out`` (19 + n).
+
+    State ``st`` and filter states ``fz`` are updated in place.
+    """
+    if st[S_INIT] == 0.0:
+        _initialise(f, w, qv, st, fb, fa, fz, prm)
+    dt = prm[P_DT]
+    mode = int(prm[P_MODE])
+    q = (st[S_Q], st[S_Q + 1], st[S_Q + 2], st[S_Q + 3])
+
+    fl0 = flt.tdf2_step(fb, fa, fz, F_TILT, f[0])
+    fl1 = flt.tdf2_step(fb, fa, fz, F_TILT + 1, f[1])
+    fl2 = flt.tdf2_step(fb, fa, fz, F_TILT + 2, f[2])
+
+    if mode == UNLIMITED:
+        # "up" as seen in the cockpit, and where the sustained specific force wants it
+        d = qrotate_inv(q, UP_C)
+        tgt = _tilt_target(fl0, fl1, fl2, prm[P_TILT_GAIN])
+        # A cockpit turning at w_c sees a W-fixed vector move as d' = -w_c x d, so carrying d
+        # onto tgt about n = (d x tgt)/|d x tgt| needs w_tilt = -rate n, rate <= tilt limit.
+        rv = rotation_between(d, tgt, ROLL_AXIS)
+        ang = math.sqrt(rv[0] ** 2 + rv[1] ** 2 + rv[2] ** 2)
+        rate = min(prm[P_TILT_K] * ang, prm[P_TILT_RATE])
+        k_tilt = rate / ang if ang > 1e-12 else 0.0
+        # w_B = (w_B . d) d  [about the vertical: followed]  +  w_perp  [tilting: high-passed]
+        wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
+        wc0 = wd * d[0] - k_tilt * rv[0] + flt.tdf2_step(
+            fb, fa, fz, F_RATE, prm[P_RGAIN] * (w[0] - wd * d[0]))
+        wc1 = wd * d[1] - k_tilt * rv[1] + flt.tdf2_step(
+            fb, fa, fz, F_RATE + 1, prm[P_RGAIN + 1] * (w[1] - wd * d[1]))
+        wc2 = wd * d[2] - k_tilt * rv[2] + flt.tdf2_step(
+            fb, fa, fz, F_RATE + 2, prm[P_RGAIN + 2] * (w[2] - wd * d[2]))
+        # q_WC <- q_WC exp(w_c dt): body-frame rotation over the tick
+        q_new = qnormalize(qmul(q, qexp((wc0 * dt, wc1 * dt, wc2 * dt))))
+    elif mode == CLASSICAL:
+        th_t = _classical_tilt_target(fl0, prm[P_TILT_GAIN], prm[P_TILT_MAX])
+        ph_t = -_classical_tilt_target(fl1, prm[P_TILT_GAIN], prm[P_TILT_MAX])
+        step = prm[P_TILT_RATE] * dt
+        st[S_TILT] += min(max(ph_t - st[S_TILT], -step), step)
+        st[S_TILT + 1] += min(max(th_t - st[S_TILT + 1], -step), step)
+        a0 = flt.tdf2_step(fb, fa, fz, F_ANG, prm[P_RGAIN] * w[0])
+        a1 = flt.tdf2_step(fb, fa, fz, F_ANG + 1, prm[P_RGAIN + 1] * w[1])
+        a2 = flt.tdf2_step(fb, fa, fz, F_ANG + 2, prm[P_RGAIN + 2] * w[2])
+        q_new = _q_from_euler(st[S_TILT] + a0, st[S_TILT + 1] + a1, a2)
+    else:
+        q_new = (qv[0], qv[1], qv[2], qv[3])
+
+    # Omega in W from the change of attitude over the tick: q_new q^* = exp(Omega dt)
+    Om = qlog(qmul(q_new, (q[0], -q[1], -q[2], -q[3])))
+    for i in range(3):
+        Om_i = Om[i] / dt
+        out[C_OMD + i] = (Om_i - st[S_OM + i]) / dt
+        out[C_OM + i] = Om_i
+        st[S_OM + i] = Om_i
+    for i in range(4):
+        st[S_Q + i] = q_new[i]
+        out[C_Q + i] = q_new[i]
+
+    # Translational channel: a_W = K_t (q_WC f_B q_WC^* + g_W) -> high-pass -> workspace
+    fW = qrotate(q_new, f)
+    for i in range(3):
+        u = prm[P_TGAIN + i] * (fW[i] + (G0 if i == 2 else 0.0))
+        p_d = flt.tdf2_step(fb, fa, fz, F_POS + i, u)
+        v_d = flt.tdf2_step(fb, fa, fz, F_VEL + i, u)
+        a_d = flt.tdf2_step(fb, fa, fz, F_ACC + i, u)
+        p, v, a, clamped = limit_axis(
+            st[S_P + i], st[S_V + i], st[S_A + i], p_d, v_d, a_d,
+            prm[P_POS + i], prm[P_VEL + i], prm[P_ACC + i], prm[P_JERK + i],
+            prm[P_KP], prm[P_KV], dt,
+        )
+        st[S_P + i], st[S_V + i], st[S_A + i] = p, v, a
+        st[S_CLAMPS] += clamped
+        out[C_P + i], out[C_V + i], out[C_A + i] = p, v, a
+
+    # Exact inverse kinematics: omega_k = G_k . Omega
+    for k in range(G.shape[0]):
+        out[C_WHEELS + k] = G[k, 0] * out[C_OM] + G[k, 1] * out[C_OM + 1] + G[k, 2] * out[C_OM + 2]
