@@ -7,7 +7,6 @@ written then. Commands that need I/O services import them lazily from ``services
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from collections.abc import Callable, Sequence
@@ -16,33 +15,15 @@ from pathlib import Path
 import numpy as np
 
 from .config import ConfigError, PlatformConfig, load_config
+from .jsonutil import dumps
 
 
 class UsageError(ValueError):
     """Bad input named precisely; exit code 2."""
 
 
-def _json_default(o: object) -> object:
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    raise TypeError(type(o).__name__)
-
-
-def _finite_or_none(obj: object) -> object:
-    """JSON has no inf/nan: they become null."""
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    if isinstance(obj, dict):
-        return {k: _finite_or_none(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [_finite_or_none(v) for v in obj]
-    return obj
-
-
 def print_json(obj: object) -> None:
-    print(json.dumps(_finite_or_none(obj), default=_json_default))
+    print(dumps(obj))
 
 
 def _config(path: str | None) -> PlatformConfig:
@@ -162,6 +143,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", required=True, help="output directory (CSV and PNG)")
     s.add_argument("--points", type=int, default=80)
     s.set_defaults(func=cmd_kinematics_sweep)
+
+    from . import cli_cueing
+
+    cli_cueing.add_commands(sub)
 
     return p
 

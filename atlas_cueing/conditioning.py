@@ -26,10 +26,10 @@ A *segment* is what the control loop needs from the latest sample (layout ``SEG_
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
 
 from .config import ConditioningConfig
 from .frames import qexp, qlog, qmul, qnormalize
+from .jit import compiled, flush
 
 N_CH = 6
 SEG_T, SEG_FADE, SEG_X, SEG_XD, SEG_OFF, SEG_Q, SEG_QOFF, SEG_HMAX = 0, 1, 2, 8, 14, 20, 24, 27
@@ -44,7 +44,7 @@ def noise_vectors(cfg: ConditioningConfig) -> tuple[np.ndarray, np.ndarray]:
     return q, r
 
 
-@njit(cache=True)
+@compiled
 def sample_segment(seg: np.ndarray, tau: float, u: np.ndarray, with_attitude: bool) -> None:
     """Conditioned input at time tau [s] into u: f_B (3), w_B (3), q_NB (4).
 
@@ -71,7 +71,7 @@ def sample_segment(seg: np.ndarray, tau: float, u: np.ndarray, with_attitude: bo
         u[6 + i] = q[i]
 
 
-@njit(cache=True)
+@compiled
 def next_segment(old: np.ndarray, first: bool, t: float, x: np.ndarray, xd: np.ndarray, q_meas: np.ndarray,
                  fade_s: float, hmax: float) -> np.ndarray:
     """The segment after a sample at t [s], continuous with the old one's extrapolation."""
@@ -85,16 +85,17 @@ def next_segment(old: np.ndarray, first: bool, t: float, x: np.ndarray, xd: np.n
     if not first:
         u = np.empty(10)
         sample_segment(old, t, u, True)
-        seg[SEG_OFF:SEG_OFF + N_CH] = u[:N_CH] - x
+        for i in range(N_CH):
+            seg[SEG_OFF + i] = flush(u[i] - x[i])
         # offset rotation, left-multiplied: q_old(t) = exp(off) q_new(t)
         qo = (u[6], u[7], u[8], u[9])
         off = qlog(qmul(qo, (q_meas[0], -q_meas[1], -q_meas[2], -q_meas[3])))
         for i in range(3):
-            seg[SEG_QOFF + i] = off[i]
+            seg[SEG_QOFF + i] = flush(off[i])
     return seg
 
 
-@njit(cache=True)
+@compiled
 def kf_step(x: np.ndarray, P: np.ndarray, dt: float, z: np.ndarray, q: np.ndarray, r: np.ndarray) -> None:
     """Predict by dt and update with z, six independent 2-state filters, in place.
 
@@ -120,8 +121,8 @@ def kf_step(x: np.ndarray, P: np.ndarray, dt: float, z: np.ndarray, q: np.ndarra
         S = a00 + r[c]
         k0 = a00 / S
         k1 = a10 / S
-        x[c, 0] = x0 + k0 * y
-        x[c, 1] = x1 + k1 * y
+        x[c, 0] = flush(x0 + k0 * y)
+        x[c, 1] = flush(x1 + k1 * y)
         # P = (I - K H) P (I - K H)' + K R K'
         b00 = (1 - k0) * a00
         b01 = (1 - k0) * a01
@@ -156,7 +157,7 @@ class InputConditioner:
         """A vehicle sample at t [s]: z = [f_B (3), w_B (3)], q_NB (4, scalar first)."""
         z = np.asarray(z, dtype=float)
         first = self.t_last is None
-        if first:
+        if self.t_last is None:
             init_filter(self.x, self.P, z, self.r)
             self.fade = initial_fade(self.control_dt)
         else:
@@ -169,7 +170,7 @@ class InputConditioner:
         self.samples += 1
 
 
-@njit(cache=True)
+@compiled
 def init_filter(x: np.ndarray, P: np.ndarray, z: np.ndarray, r: np.ndarray) -> None:
     """First sample: value measured (variance R), rate unknown (variance P0_RATE)."""
     x[:, :] = 0.0
@@ -180,19 +181,19 @@ def init_filter(x: np.ndarray, P: np.ndarray, z: np.ndarray, r: np.ndarray) -> N
         P[c, 1, 1] = P0_RATE
 
 
-@njit(cache=True)
+@compiled
 def initial_fade(control_dt: float) -> float:
     """Fade length before any input period is known: one 60 Hz frame [s]."""
     return min(max(1.0 / 60.0, control_dt), 0.1)
 
 
-@njit(cache=True)
+@compiled
 def next_fade(fade: float, dt_in: float, control_dt: float) -> float:
     """Running estimate of the input period (the fade length) [s], in [control dt, 0.1 s]."""
     return min(max(0.9 * fade + 0.1 * dt_in, control_dt), 0.1)
 
 
-@njit(cache=True)
+@compiled
 def condition_all(t_in: np.ndarray, z_in: np.ndarray, q_in: np.ndarray, q: np.ndarray, r: np.ndarray,
                   control_dt: float, hmax: float) -> np.ndarray:
     """Segments for a whole recording (compiled twin of InputConditioner), (m, SEG_LEN)."""

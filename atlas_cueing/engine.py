@@ -7,13 +7,14 @@ Streaming (a live stage): :meth:`CueingEngine.push` a vehicle sample whenever on
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
-from .conditioning import SEG_LEN, SEG_T, InputConditioner, condition_all, noise_vectors, sample_segment
+from .conditioning import SEG_T, InputConditioner, condition_all, noise_vectors, sample_segment
 from .config import PlatformConfig
+from .jit import compiled
 from .kinematics import geometry_from_config
 from .washout import ATTITUDE, C_WHEELS, N_STATE, P_MODE, WashoutDesign, design, washout_tick
 
@@ -36,27 +37,29 @@ class VehicleRecording:
         return int(self.t.shape[0])
 
 
-@njit(cache=True)
+@compiled
 def _tick(seg: np.ndarray, tau: float, u: np.ndarray, st: np.ndarray, fb: np.ndarray, fa: np.ndarray,
           fz: np.ndarray, prm: np.ndarray, G: np.ndarray, out: np.ndarray) -> None:
     sample_segment(seg, tau, u, prm[P_MODE] == ATTITUDE)
     washout_tick(u[0:3], u[3:6], u[6:10], st, fb, fa, fz, prm, G, out)
 
 
-@njit(cache=True)
-def _run(segs: np.ndarray, t0: float, n_ticks: int, dt: float, st: np.ndarray, fb: np.ndarray,
-         fa: np.ndarray, fz: np.ndarray, prm: np.ndarray, G: np.ndarray, n_out: int) -> np.ndarray:
-    out = np.empty((n_ticks, 1 + n_out))
+@compiled
+def _run(segs: np.ndarray, j: int, t0: float, k0: int, dt: float, st: np.ndarray, fb: np.ndarray,
+         fa: np.ndarray, fz: np.ndarray, prm: np.ndarray, G: np.ndarray, out: np.ndarray) -> int:
+    """Ticks k0 .. k0 + len(out) - 1 at tau = t0 + k dt into ``out`` (t, command row).
+
+    j: index of the segment in force; returns the index in force after the last tick.
+    """
     u = np.empty(10)
-    j = 0
     m = segs.shape[0]
-    for k in range(n_ticks):
-        tau = t0 + k * dt
+    for k in range(out.shape[0]):
+        tau = t0 + (k0 + k) * dt
         while j + 1 < m and segs[j + 1, SEG_T] <= tau + 1e-12:
             j += 1
         out[k, 0] = tau
         _tick(segs[j], tau, u, st, fb, fa, fz, prm, G, out[k, 1:])
-    return out
+    return j
 
 
 class CueingEngine:
@@ -106,20 +109,35 @@ def control_ticks(t_first: float, t_last: float, dt: float) -> int:
     return int(np.floor((t_last - t_first) / dt + 1e-9)) + 1
 
 
-def replay(cfg: PlatformConfig, rec: VehicleRecording) -> np.ndarray:
-    """Batch: a whole recording to motion commands at the control rate.
+#: Ticks per chunk of a batch replay: ~12 MB of output for three wheels, reused.
+CHUNK_TICKS = 1 << 16
 
-    Returns (N, 1 + 19 + n): t [s], then the command row of :meth:`CueingEngine.tick`.
+
+def replay_chunks(cfg: PlatformConfig, rec: VehicleRecording, chunk: int = CHUNK_TICKS) -> Iterator[np.ndarray]:
+    """Batch: a whole recording to motion commands at the control rate, in chunks.
+
+    Yields arrays (<= chunk, 1 + 19 + n): t [s], then the command row of
+    :meth:`CueingEngine.tick`. The array is reused: copy it to keep it. Memory stays
+    bounded however long the recording.
     """
     eng = CueingEngine(cfg)
     q, r = noise_vectors(cfg.conditioning)
     z = np.ascontiguousarray(np.column_stack([rec.f_B, rec.w_B]))
     segs = condition_all(np.ascontiguousarray(rec.t, dtype=float), z, np.ascontiguousarray(rec.q_NB), q, r,
                          eng.dt, cfg.conditioning.max_extrapolation_s)
-    assert segs.shape[1] == SEG_LEN
     n = control_ticks(float(rec.t[0]), float(rec.t[-1]), eng.dt)
     d = eng.design
-    return _run(segs, float(rec.t[0]), n, eng.dt, eng.st, d.fb, d.fa, eng.fz, d.prm, eng.G, eng.n_out)
+    buf = np.empty((min(chunk, n), 1 + eng.n_out))
+    j = 0
+    for k0 in range(0, n, chunk):
+        view = buf[: min(chunk, n - k0)]
+        j = _run(segs, j, float(rec.t[0]), k0, eng.dt, eng.st, d.fb, d.fa, eng.fz, d.prm, eng.G, view)
+        yield view
+
+
+def replay(cfg: PlatformConfig, rec: VehicleRecording) -> np.ndarray:
+    """Batch replay of a whole recording into one array (see :func:`replay_chunks`)."""
+    return np.concatenate([c.copy() for c in replay_chunks(cfg, rec)])
 
 
 def stream(cfg: PlatformConfig, rec: VehicleRecording) -> np.ndarray:

@@ -14,8 +14,9 @@ from dataclasses import dataclass
 
 import control
 import numpy as np
-from numba import njit
 from scipy import signal
+
+from .jit import compiled, flush
 
 #: Highest filter order the compiled bank carries (3rd-order heave/translational washout).
 MAX_ORDER = 3
@@ -39,6 +40,11 @@ class DiscreteFilter:
     continuous: control.TransferFunction
 
     @property
+    def dc_gain(self) -> float:
+        """H(s = 0) of the continuous design (Tustin, ZOH and FOH all keep it)."""
+        return float(np.real(control.dcgain(self.continuous)))
+
+    @property
     def order(self) -> int:
         return len(self.a) - 1
 
@@ -54,7 +60,10 @@ class DiscreteFilter:
         """Filter a whole recording (scipy lfilter); starts in steady state at u0 if given."""
         zi = None
         if u0 is not None:
-            zi = signal.lfilter_zi(self.b, self.a) * u0
+            z = np.zeros((1, MAX_ORDER))
+            b, a = self.padded()
+            tdf2_steady(b[None, :], a[None, :], z, 0, float(u0), self.dc_gain * float(u0))
+            zi = z[0, : self.order]
         y = signal.lfilter(self.b, self.a, u, zi=zi)
         return y[0] if zi is not None else y
 
@@ -78,6 +87,10 @@ def discretise(sys: control.TransferFunction, dt: float, method: str, prewarp_ra
     num = np.concatenate([np.zeros(n - len(num)), num])
     den = np.concatenate([np.zeros(n - len(den)), den])
     b, a = num / den[0], den / den[0]
+    if np.real(control.dcgain(sys)) == 0.0:
+        # A washout (zero DC gain) must wash out exactly: put its zero at z = 1 back where
+        # rounding of the coefficients moved it, or a sustained input leaves an offset.
+        b = b - b.sum() / len(b)
     if len(a) - 1 > MAX_ORDER:
         raise ValueError(f"filter order {len(a) - 1} exceeds {MAX_ORDER}")
     if np.any(np.abs(np.roots(a)) >= 1.0):
@@ -127,7 +140,7 @@ def otolith(K: float, tL: float, tS: float, tA: float) -> control.TransferFuncti
 # -- Compiled per-tick step ---------------------------------------------------------------
 
 
-@njit(cache=True)
+@compiled
 def tdf2_step(b: np.ndarray, a: np.ndarray, z: np.ndarray, i: int, x: float) -> float:
     """One sample of filter i of a bank in transposed direct form II; z[i] updated in place.
 
@@ -138,20 +151,18 @@ def tdf2_step(b: np.ndarray, a: np.ndarray, z: np.ndarray, i: int, x: float) -> 
     y = b[i, 0] * x + z[i, 0]
     n = z.shape[1]
     for j in range(n - 1):
-        z[i, j] = b[i, j + 1] * x - a[i, j + 1] * y + z[i, j + 1]
-    z[i, n - 1] = b[i, n] * x - a[i, n] * y
+        z[i, j] = flush(b[i, j + 1] * x - a[i, j + 1] * y + z[i, j + 1])
+    z[i, n - 1] = flush(b[i, n] * x - a[i, n] * y)
     return y
 
 
-@njit(cache=True)
-def tdf2_steady(b: np.ndarray, a: np.ndarray, z: np.ndarray, i: int, x: float) -> None:
-    """Set z[i] to the steady state of a constant input x (output: DC gain times x)."""
-    sb = 0.0
-    sa = 0.0
-    for j in range(b.shape[1]):
-        sb += b[i, j]
-        sa += a[i, j]
-    y = x * sb / sa
+@compiled
+def tdf2_steady(b: np.ndarray, a: np.ndarray, z: np.ndarray, i: int, x: float, y: float) -> None:
+    """Set z[i] to the steady state of a constant input x with output y = H(1) x.
+
+    The DC gain comes from the continuous design (exactly 0 for a high-pass): summing the
+    discrete coefficients, sum(b) / sum(a), divides round-off by a number near 0.
+    """
     n = z.shape[1]
     z[i, n - 1] = b[i, n] * x - a[i, n] * y
     for j in range(n - 2, -1, -1):

@@ -19,8 +19,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
 from scipy.spatial.transform import Rotation
+
+from .jit import compiled
 
 #: Standard gravity [m/s^2].
 G0 = 9.80665
@@ -32,7 +33,7 @@ G_W = np.array([0.0, 0.0, G0])
 # keeps quaternions and vectors in registers instead of allocating arrays.
 
 
-@njit(cache=True)
+@compiled
 def qmul(p, q) -> tuple[float, float, float, float]:
     """Hamilton product p q (scalar first)."""
     return (
@@ -43,12 +44,12 @@ def qmul(p, q) -> tuple[float, float, float, float]:
     )
 
 
-@njit(cache=True)
+@compiled
 def qconj(q) -> tuple[float, float, float, float]:
     return (q[0], -q[1], -q[2], -q[3])
 
 
-@njit(cache=True)
+@compiled
 def qrotate(q, v) -> tuple[float, float, float]:
     """v' = q v q^*  (rotates a vector expressed in B into A for q = q_AB)."""
     w, x, y, z = q[0], q[1], q[2], q[3]
@@ -63,13 +64,13 @@ def qrotate(q, v) -> tuple[float, float, float]:
     )
 
 
-@njit(cache=True)
+@compiled
 def qrotate_inv(q, v) -> tuple[float, float, float]:
     """q^* v q: a vector in A expressed in B, for q = q_AB."""
     return qrotate((q[0], -q[1], -q[2], -q[3]), v)
 
 
-@njit(cache=True)
+@compiled
 def qexp(rv) -> tuple[float, float, float, float]:
     """Unit quaternion of the rotation vector rv [rad] (axis * angle)."""
     th2 = rv[0] * rv[0] + rv[1] * rv[1] + rv[2] * rv[2]
@@ -85,7 +86,7 @@ def qexp(rv) -> tuple[float, float, float, float]:
     return (w, k * rv[0], k * rv[1], k * rv[2])
 
 
-@njit(cache=True)
+@compiled
 def qlog(q) -> tuple[float, float, float]:
     """Rotation vector [rad] of a unit quaternion, angle in [0, pi] (shortest rotation)."""
     w, x, y, z = q[0], q[1], q[2], q[3]
@@ -102,13 +103,13 @@ def qlog(q) -> tuple[float, float, float]:
     return (k * x, k * y, k * z)
 
 
-@njit(cache=True)
+@compiled
 def qnormalize(q) -> tuple[float, float, float, float]:
     n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
 
 
-@njit(cache=True)
+@compiled
 def rotation_between(a, b, fallback_axis) -> tuple[float, float, float]:
     """Rotation vector [rad] of the shortest rotation taking unit a onto unit b.
 

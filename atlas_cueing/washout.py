@@ -32,11 +32,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from numba import njit
 
 from . import filters as flt
 from .config import PlatformConfig
 from .frames import G0, qexp, qlog, qmul, qnormalize, qrotate, qrotate_inv, rotation_between
+from .jit import compiled
 from .workspace import limit_axis
 
 MODES = {"classical": 0, "unlimited": 1, "attitude": 2}
@@ -49,7 +49,8 @@ N_FILTERS = 18
 # Parameter vector
 P_DT, P_MODE, P_TILT_GAIN, P_TILT_RATE, P_TILT_K, P_TILT_MAX, P_KP, P_KV = range(8)
 P_POS, P_VEL, P_ACC, P_JERK, P_TGAIN, P_RGAIN = 8, 11, 14, 17, 20, 23
-N_PARAMS = 26
+P_DC = 26  # DC gain of each filter slot (N_FILTERS values), for steady-state starts
+N_PARAMS = P_DC + 18
 
 # State vector
 S_Q, S_P, S_V, S_A, S_OM, S_TILT, S_INIT, S_CLAMPS = 0, 4, 7, 10, 13, 16, 18, 19
@@ -101,8 +102,10 @@ def design(cfg: PlatformConfig) -> WashoutDesign:
         slots.append((F_ANG + i, f))
     fb = np.zeros((N_FILTERS, flt.MAX_ORDER + 1))
     fa = np.zeros((N_FILTERS, flt.MAX_ORDER + 1))
+    dc = np.zeros(N_FILTERS)
     for slot, f in slots:
         fb[slot], fa[slot] = f.padded()
+        dc[slot] = f.dc_gain
 
     lim = cfg.gantry.limits
     wn_t = cfg.gantry.track_wn_rad_s
@@ -121,6 +124,7 @@ def design(cfg: PlatformConfig) -> WashoutDesign:
     prm[P_JERK:P_JERK + 3] = lim.jerk_m_s3
     prm[P_TGAIN:P_TGAIN + 3] = tr.gain
     prm[P_RGAIN:P_RGAIN + 3] = ro.gain
+    prm[P_DC:P_DC + N_FILTERS] = dc
     return WashoutDesign(dt=dt, filters=fs, fb=fb, fa=fa, prm=prm)
 
 
@@ -128,7 +132,7 @@ UP_C = (0.0, 0.0, -1.0)  # "up" in a level cockpit (z down)
 ROLL_AXIS = (1.0, 0.0, 0.0)  # the cockpit rolls over when the demand is exactly inverted
 
 
-@njit(cache=True)
+@compiled
 def _tilt_target(f0: float, f1: float, f2: float, k: float) -> tuple[float, float, float]:
     """Unit direction the cockpit's "up" should take: the low-passed specific force,
     blended towards level (-z_C) by 1 - k. In free fall (|f| ~ 0) there is no demand."""
@@ -142,7 +146,7 @@ def _tilt_target(f0: float, f1: float, f2: float, k: float) -> tuple[float, floa
     return (t0 / tn, t1 / tn, t2 / tn)
 
 
-@njit(cache=True)
+@compiled
 def _q_from_euler(phi: float, theta: float, psi: float) -> tuple[float, float, float, float]:
     """q = qz(psi) qy(theta) qx(phi), aerospace Z-Y-X (classical mode's small angles)."""
     cr, sr = math.cos(0.5 * phi), math.sin(0.5 * phi)
@@ -156,20 +160,25 @@ def _q_from_euler(phi: float, theta: float, psi: float) -> tuple[float, float, f
     )
 
 
-@njit(cache=True)
+@compiled
 def _classical_tilt_target(fl: float, k: float, max_rad: float) -> float:
     """Small-angle tilt [rad] whose gravity component gives k * fl: asin(k fl / g), limited."""
     lim = math.sin(max_rad)
     return math.asin(min(max(k * fl / G0, -lim), lim))
 
 
-@njit(cache=True)
+@compiled
+def _steady(fb: np.ndarray, fa: np.ndarray, fz: np.ndarray, prm: np.ndarray, i: int, x: float) -> None:
+    flt.tdf2_steady(fb, fa, fz, i, x, prm[P_DC + i] * x)
+
+
+@compiled
 def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np.ndarray,
                 prm: np.ndarray) -> None:
     """Start in steady state on the first input: no start-up transient, gantry at home."""
     mode = int(prm[P_MODE])
     for i in range(3):
-        flt.tdf2_steady(fb, fa, fz, F_TILT + i, f[i])
+        _steady(fb, fa, fz, prm, F_TILT + i, f[i])
     if mode == UNLIMITED:
         # The cockpit starts already tilted onto the sustained specific force.
         tgt = _tilt_target(f[0], f[1], f[2], prm[P_TILT_GAIN])
@@ -179,12 +188,12 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
         wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
         for i in range(3):
             wp = w[i] - wd * d[i]
-            flt.tdf2_steady(fb, fa, fz, F_RATE + i, prm[P_RGAIN + i] * wp)
+            _steady(fb, fa, fz, prm, F_RATE + i, prm[P_RGAIN + i] * wp)
     elif mode == CLASSICAL:
         st[S_TILT] = -_classical_tilt_target(f[1], prm[P_TILT_GAIN], prm[P_TILT_MAX])
         st[S_TILT + 1] = _classical_tilt_target(f[0], prm[P_TILT_GAIN], prm[P_TILT_MAX])
         for i in range(3):
-            flt.tdf2_steady(fb, fa, fz, F_ANG + i, prm[P_RGAIN + i] * w[i])
+            _steady(fb, fa, fz, prm, F_ANG + i, prm[P_RGAIN + i] * w[i])
         q = _q_from_euler(st[S_TILT], st[S_TILT + 1], 0.0)
     else:
         q = (qv[0], qv[1], qv[2], qv[3])
@@ -194,12 +203,12 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
     for i in range(3):
         u = prm[P_TGAIN + i] * (fW[i] + (G0 if i == 2 else 0.0))
         for slot in (F_POS, F_VEL, F_ACC):
-            flt.tdf2_steady(fb, fa, fz, slot + i, u)
+            _steady(fb, fa, fz, prm, slot + i, u)
     st[S_P:S_OM + 3] = 0.0
     st[S_INIT] = 1.0
 
 
-@njit(cache=True)
+@compiled
 def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np.ndarray,
                  prm: np.ndarray, G: np.ndarray, out: np.ndarray) -> None:
     """One control tick: vehicle (f_B, w_B, q_NB) -> motion command row ``out`` (19 + n).

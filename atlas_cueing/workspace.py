@@ -9,13 +9,13 @@ Per axis, each tick (dt [s]), given the washout's desired position p_d [m], velo
 2. brake:   the speed from which the axis can still stop before the end of its stroke,
             decelerating at A_b = A/2 after a jerk ramp of t_j = 2 A / J:
                 v_b(d) = A_b (sqrt(t_j^2 + 2 d / A_b) - t_j),  d = distance left [m]
-            and the acceleration that reaches a speed bound v* with jerk J at most and
-            does not step past it within the tick:
-                a <= min(sgn(v* - v) sqrt(2 J |v* - v|), (v* - v) / dt)
+            and the acceleration that reaches a speed bound v* with jerk J/2 and does not
+            step past it within the tick:
+                a <= min(sgn(v* - v) sqrt(J |v* - v|), (v* - v) / dt)
 3. limit:   a within the braking band, within +-J dt of the previous a, within +-A.
 4. integrate exactly for constant a: p += v dt + a dt^2 / 2;  v += a dt.
 
-Half the deceleration is kept in reserve for the jerk-limited transition onto the braking
+Half the deceleration and half the jerk are kept in reserve for the jerk-limited transition onto the braking
 curve; tests drive the limiter with random aggressive demands and check every limit.
 """
 
@@ -23,10 +23,10 @@ from __future__ import annotations
 
 import math
 
-from numba import njit
+from .jit import compiled, flush
 
 
-@njit(cache=True)
+@compiled
 def brake_speed(d: float, A: float, J: float) -> float:
     """Largest speed [m/s] that can still stop within distance d [m] (0 if d <= 0)."""
     if d <= 0.0:
@@ -37,7 +37,7 @@ def brake_speed(d: float, A: float, J: float) -> float:
     return Ab * (math.sqrt(tj * tj + 2.0 * d / Ab) - tj)
 
 
-@njit(cache=True)
+@compiled
 def _speed_bound(d: float, V: float, A: float, J: float) -> float:
     """min(V, brake_speed(d)), without the square root when the stroke left is ample:
     brake_speed(d) >= V exactly when d >= V t_j + V^2 / (2 A_b)."""
@@ -46,16 +46,18 @@ def _speed_bound(d: float, V: float, A: float, J: float) -> float:
     return min(V, brake_speed(d, A, J))
 
 
-@njit(cache=True)
+@compiled
 def _accel_bound(dv: float, A: float, J: float) -> float:
-    """min(A, sgn(dv) sqrt(2 J |dv|)): the acceleration from which a speed margin dv can
-    still be closed with jerk J (the root is skipped when it exceeds A: dv >= A^2 / 2J)."""
-    if dv >= A * A / (2.0 * J):
+    """min(A, sgn(dv) sqrt(J |dv|)): the acceleration from which a speed margin dv can be
+    closed with jerk J/2 (half kept in reserve, as for the braking curve: following the
+    curve tick by tick then never needs the full jerk limit). The root is skipped when it
+    exceeds A: dv >= A^2 / J."""
+    if dv >= A * A / J:
         return A
-    return math.sqrt(2.0 * J * dv) if dv >= 0.0 else -math.sqrt(-2.0 * J * dv)
+    return math.sqrt(J * dv) if dv >= 0.0 else -math.sqrt(-J * dv)
 
 
-@njit(cache=True)
+@compiled
 def limit_axis(
     p: float, v: float, a_prev: float,
     p_d: float, v_d: float, a_d: float,
@@ -94,4 +96,4 @@ def limit_axis(
         p_new, v_new, clamped = P, 0.0, 1
     elif p_new < -P:
         p_new, v_new, clamped = -P, 0.0, 1
-    return p_new, v_new, a, clamped
+    return flush(p_new), flush(v_new), flush(a), clamped

@@ -1,0 +1,111 @@
+"""CLI commands of the cueing core: replay, evaluate, maneuver, bench."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from .jsonutil import dumps
+from .vehicle_io import InputError
+
+
+def _cfg(args: argparse.Namespace):
+    from .cli import _config
+
+    cfg = _config(args.config)
+    if getattr(args, "mode", None):
+        cfg = cfg.model_copy(update={"cueing": cfg.cueing.model_copy(update={"mode": args.mode})})
+    return cfg
+
+
+def _usage(err: Exception) -> Exception:
+    from .cli import UsageError
+
+    return UsageError(str(err))
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    from .engine import replay_chunks
+    from .vehicle_io import read_vehicle_csv, write_commands_csv
+
+    cfg = _cfg(args)
+    try:
+        rec = read_vehicle_csv(args.vehicle, need_attitude=cfg.cueing.mode == "attitude")
+    except InputError as err:
+        raise _usage(err) from None
+    rows = write_commands_csv(args.out, replay_chunks(cfg, rec), cfg.geometry.n_wheels)
+    print(f"wrote {rows} commands at {cfg.rates.control_hz:g} Hz ({cfg.cueing.mode}) to {args.out}")
+    return 0
+
+
+def cmd_evaluate(args: argparse.Namespace) -> int:
+    from .evaluate_report import run_evaluation
+    from .vehicle_io import read_vehicle_csv
+
+    cfg = _cfg(args)
+    try:
+        rec = read_vehicle_csv(args.vehicle)
+    except InputError as err:
+        raise _usage(err) from None
+    metrics_path = run_evaluation(cfg, rec, Path(args.out))
+    print(f"wrote {metrics_path} and plots in {args.out}")
+    return 0
+
+
+def cmd_maneuver(args: argparse.Namespace) -> int:
+    from .maneuvers import MANEUVERS, euler_columns, maneuver
+    from .vehicle_io import write_vehicle_csv
+
+    if args.name not in MANEUVERS:
+        from .cli import UsageError
+
+        raise UsageError(f"unknown manoeuvre {args.name!r}; choose from {', '.join(MANEUVERS)}")
+    rec = maneuver(args.name, rate_hz=args.rate, duration_s=args.duration)
+    write_vehicle_csv(args.out, rec, euler_columns(rec))
+    print(f"wrote {len(rec)} samples of {args.name} at {args.rate:g} Hz to {args.out}")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from .bench import run_bench
+
+    cfg = _cfg(args)
+    result = run_bench(cfg, pipeline=not args.no_pipeline, duration_s=args.duration)
+    if args.json:
+        print(dumps(result))
+    else:
+        for k, v in result.items():
+            print(f"{k:>22}: {v}")
+    return 0
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    from .maneuvers import MANEUVERS
+
+    modes = ["classical", "unlimited", "attitude"]
+    r = sub.add_parser("replay", help="vehicle CSV -> motion commands CSV at the control rate")
+    r.add_argument("vehicle", help="vehicle CSV (t, fx, fy, fz, p, q, r[, phi, theta, psi])")
+    r.add_argument("--config", help="platform YAML (default: the embedded default)")
+    r.add_argument("--out", required=True, help="commands CSV to write")
+    r.add_argument("--mode", choices=modes, help="override cueing.mode")
+    r.set_defaults(func=cmd_replay)
+
+    e = sub.add_parser("evaluate", help="run all three modes; metrics JSON and perception plots")
+    e.add_argument("vehicle")
+    e.add_argument("--config")
+    e.add_argument("--out", required=True, help="output directory")
+    e.set_defaults(func=cmd_evaluate)
+
+    m = sub.add_parser("maneuver", help="write a test manoeuvre as a vehicle CSV")
+    m.add_argument("name", help=f"one of: {', '.join(MANEUVERS)}")
+    m.add_argument("--out", required=True)
+    m.add_argument("--rate", type=float, default=120.0, help="sample rate [Hz] (default 120, like JSBSim)")
+    m.add_argument("--duration", type=float, default=None, help="length [s] (default: the manoeuvre's own)")
+    m.set_defaults(func=cmd_maneuver)
+
+    b = sub.add_parser("bench", help="timing figures: tick, batch replay (and the pipeline, when present)")
+    b.add_argument("--config")
+    b.add_argument("--json", action="store_true")
+    b.add_argument("--no-pipeline", action="store_true", help="skip the end-to-end Zenoh pipeline figures")
+    b.add_argument("--duration", type=float, default=30.0, help="pipeline run length [s]")
+    b.set_defaults(func=cmd_bench, mode=None)

@@ -1,0 +1,130 @@
+"""replay, evaluate, maneuver and bench as a user runs them; bad input refused cleanly."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from atlas_cueing.maneuvers import MANEUVERS
+from tests.conftest import DEFAULT_CONFIG, run_cli
+
+HEADER = "t,x,y,z,vx,vy,vz,ax,ay,az,qw,qx,qy,qz,wx,wy,wz,w1,w2,w3"
+
+
+@pytest.fixture(scope="module")
+def surge_csv(tmp_path_factory) -> Path:
+    p = tmp_path_factory.mktemp("man") / "surge.csv"
+    r = run_cli("maneuver", "surge_step", "--out", str(p))
+    assert r.returncode == 0, r.stderr
+    return p
+
+
+def test_every_maneuver_is_written(tmp_path: Path):
+    for name in MANEUVERS:
+        p = tmp_path / f"{name}.csv"
+        r = run_cli("maneuver", name, "--out", str(p), "--duration", "3")
+        assert r.returncode == 0, r.stderr
+        rows = list(csv.DictReader(p.open()))
+        assert len(rows) == 361
+        assert set(rows[0]) == {"t", "fx", "fy", "fz", "p", "q", "r", "phi", "theta", "psi"}
+        assert float(rows[0]["fz"]) == pytest.approx(-9.80665)
+
+
+def test_unknown_maneuver_exit_2(tmp_path: Path):
+    r = run_cli("maneuver", "barrel_of_monkeys", "--out", str(tmp_path / "x.csv"))
+    assert r.returncode == 2 and "surge_step" in r.stderr
+    assert not (tmp_path / "x.csv").exists()
+
+
+@pytest.mark.parametrize("mode", ["classical", "unlimited", "attitude"])
+def test_replay_writes_commands_at_the_control_rate(tmp_path: Path, surge_csv: Path, mode: str):
+    out = tmp_path / "cmd.csv"
+    r = run_cli("replay", str(surge_csv), "--config", str(DEFAULT_CONFIG), "--out", str(out), "--mode", mode)
+    assert r.returncode == 0, r.stderr
+    lines = out.read_text().splitlines()
+    assert lines[0] == HEADER
+    data = np.loadtxt(out, delimiter=",", skiprows=1)
+    assert data.shape == (50001, 20)
+    np.testing.assert_allclose(np.diff(data[:, 0]), 1e-3, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(data[:, 10:14], axis=1), 1.0, atol=1e-8)
+
+
+def bad_file(tmp_path: Path, surge_csv: Path, row: int, col: str, value: str) -> Path:
+    lines = surge_csv.read_text().splitlines()
+    header = lines[0].split(",")
+    cells = lines[row - 1].split(",")
+    cells[header.index(col)] = value
+    lines[row - 1] = ",".join(cells)
+    p = tmp_path / "bad.csv"
+    p.write_text("\n".join(lines) + "\n")
+    return p
+
+
+@pytest.mark.parametrize(
+    ("row", "col", "value", "words"),
+    [
+        (40, "fx", "nan", "row 40, column fx"),
+        (41, "q", "inf", "row 41, column q"),
+        (42, "t", "0.1", "row 42, column t"),
+        (43, "fz", "-322.0", "row 43, column fz"),
+        (44, "r", "90", "row 44, column r"),
+        (45, "p", "fast", "row 45, column p"),
+    ],
+)
+def test_bad_rows_are_refused_with_row_and_column_and_no_output(tmp_path, surge_csv, row, col, value, words):
+    bad = bad_file(tmp_path, surge_csv, row, col, value)
+    out = tmp_path / "cmd.csv"
+    r = run_cli("replay", str(bad), "--out", str(out))
+    assert r.returncode == 2
+    assert words in r.stderr, r.stderr
+    assert not out.exists()
+    assert not any(tmp_path.glob(".cmd.csv.*")), "a partial temporary file was left behind"
+
+
+def test_missing_column_refused(tmp_path: Path):
+    p = tmp_path / "v.csv"
+    p.write_text("t,fx,fy,fz,p,q\n0,0,0,-9.8,0,0\n0.01,0,0,-9.8,0,0\n")
+    r = run_cli("replay", str(p), "--out", str(tmp_path / "o.csv"))
+    assert r.returncode == 2 and "missing column(s) r" in r.stderr
+
+
+def test_attitude_mode_needs_euler_columns(tmp_path: Path):
+    p = tmp_path / "v.csv"
+    p.write_text("t,fx,fy,fz,p,q,r,extra\n0,0,0,-9.8,0,0,0,x\n0.01,0,0,-9.8,0,0,0,y\n")
+    r = run_cli("replay", str(p), "--out", str(tmp_path / "o.csv"), "--mode", "attitude")
+    assert r.returncode == 2 and "phi, theta, psi" in r.stderr
+    r = run_cli("replay", str(p), "--out", str(tmp_path / "o.csv"))
+    assert r.returncode == 0, r.stderr  # extra columns are ignored
+
+
+def test_evaluate_writes_metrics_and_plots_for_all_modes(tmp_path: Path):
+    v = tmp_path / "turn.csv"
+    assert run_cli("maneuver", "coordinated_turn", "--out", str(v), "--duration", "20").returncode == 0
+    r = run_cli("evaluate", str(v), "--out", str(tmp_path / "ev"))
+    assert r.returncode == 0, r.stderr
+    m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
+    assert set(m) == {"classical", "unlimited", "attitude"}
+    for mode in m.values():
+        assert set(mode["specific_force"]) == {"x", "y", "z"}
+        assert set(mode["angular_velocity"]) == {"roll", "pitch", "yaw"}
+        assert set(mode["specific_force"]["x"]) == {"rmse", "correlation", "false_cue_fraction", "delay_s"}
+        for ax in mode["workspace"].values():
+            assert 0 <= ax["peak_position_fraction"] <= 1
+    # the attitude mode reproduces the yaw rate the pilot perceives far better than the
+    # washout of the classical mode does
+    assert m["unlimited"]["angular_velocity"]["yaw"]["rmse"] < m["classical"]["angular_velocity"]["yaw"]["rmse"]
+    for mode in ("classical", "unlimited", "attitude"):
+        assert (tmp_path / "ev" / f"{mode}.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_bench_json_reports_tick_and_batch(tmp_path: Path):
+    r = run_cli("bench", "--json", "--no-pipeline", timeout=300)
+    assert r.returncode == 0, r.stderr
+    b = json.loads(r.stdout)
+    assert b["tick_us"]["p50"] > 0 and b["tick_us"]["p99"] >= b["tick_us"]["p50"]
+    assert b["batch_ticks_per_s"] > 1000 and math.isfinite(b["batch_ticks_per_s"])
