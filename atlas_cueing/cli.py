@@ -147,6 +147,12 @@ def build_parser() -> argparse.ArgumentParser:
     from . import cli_cueing
 
     cli_cueing.add_commands(sub)
+    try:  # the service shells ship in the same distribution; their commands import I/O lazily
+        from services import cli as services_cli
+    except ImportError:  # pragma: no cover
+        pass
+    else:
+        services_cli.add_commands(sub)
 
     return p
 

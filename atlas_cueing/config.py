@@ -190,16 +190,74 @@ class PerceptionConfig(_Model):
     otolith: OtolithModel = Field(default_factory=OtolithModel)
 
 
+class ZenohConfig(_Model):
+    """How a stage joins the Zenoh network. Default: peer mode on loopback, multicast
+    scouting off (works on a machine with no network), connecting to a router or peer on
+    tcp/127.0.0.1:7447. ``atlas-cueing run`` overrides listen/connect per stage with a
+    full mesh on free loopback ports."""
+
+    mode: Literal["peer", "client"] = "peer"
+    listen: list[str] = Field(default_factory=list)
+    connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
+    multicast_scouting: bool = False
+    #: transport/unicast/lowlatency + qos off: ~60 us a hop on loopback instead of ~110.
+    #: Every session of a network must agree on it.
+    low_latency: bool = True
+
+    @model_validator(mode="after")
+    def _endpoints(self) -> ZenohConfig:
+        for e in [*self.listen, *self.connect]:
+            if "/" not in e or e.split("/", 1)[0] not in ("tcp", "udp", "tls", "quic", "unixsock-stream", "ws"):
+                raise ValueError(f"endpoint {e!r} is not of the form <protocol>/<address>, e.g. tcp/127.0.0.1:7447")
+        return self
+
+
+class SourceConfig(_Model):
+    """The vehicle source stage."""
+
+    kind: Literal["jsbsim", "replay"] = "jsbsim"
+    aircraft: str = Field(default="c172x", pattern=r"^[A-Za-z0-9_\-]+$")
+    sim_hz: float = Field(default=120.0, ge=10, le=2000)
+    #: Initial conditions of the JSBSim aircraft
+    altitude_m: float = Field(default=1500.0, gt=50)
+    airspeed_kt: float = Field(default=100.0, gt=30, lt=1000)
+    heading_deg: float = 0.0
+    #: replay source: the vehicle CSV to play, looped
+    replay_file: str | None = None
+    realtime: bool = True
+
+
+class StagesConfig(_Model):
+    #: No vehicle state for this long: cueing washes the platform back home.
+    source_timeout_ms: float = Field(default=500.0, gt=0)
+    #: Time to blend the input to neutral when the source goes stale [s].
+    stale_blend_s: float = Field(default=1.0, gt=0)
+    status_hz: float = Field(default=2.0, gt=0, le=50)
+    #: Process priority of the stages (Unix nice; negative needs the privilege to raise it).
+    nice: int = Field(default=-10, ge=-20, le=19)
+
+
+class DrivesConfig(_Model):
+    """Wheel drive limits checked by the kinematics stage."""
+
+    max_wheel_speed_rad_s: float = Field(default=60.0, gt=0)
+    max_wheel_accel_rad_s2: float = Field(default=200.0, gt=0)
+
+
 class PlatformConfig(_Model):
     """A whole Atlas platform. Sections are added by later features; unknown keys refused."""
 
-    platform_id: str = Field(default="atlas1", pattern=r"^[A-Za-z0-9_\-]{1,64}$")
+    platform_id: str = Field(default="atlas1", pattern=r"^[A-Za-z0-9_\-]{1,16}$")
     geometry: GeometryConfig
     gantry: GantryConfig = Field(default_factory=GantryConfig)
     cueing: CueingConfig = Field(default_factory=CueingConfig)
     conditioning: ConditioningConfig = Field(default_factory=ConditioningConfig)
     rates: RatesConfig = Field(default_factory=RatesConfig)
     perception: PerceptionConfig = Field(default_factory=PerceptionConfig)
+    zenoh: ZenohConfig = Field(default_factory=ZenohConfig)
+    source: SourceConfig = Field(default_factory=SourceConfig)
+    stages: StagesConfig = Field(default_factory=StagesConfig)
+    drives: DrivesConfig = Field(default_factory=DrivesConfig)
 
     @model_validator(mode="after")
     def _filters_below_nyquist(self) -> PlatformConfig:

@@ -16,7 +16,7 @@ from .conditioning import SEG_T, InputConditioner, condition_all, noise_vectors,
 from .config import PlatformConfig
 from .jit import compiled
 from .kinematics import geometry_from_config
-from .washout import ATTITUDE, C_WHEELS, N_STATE, P_MODE, WashoutDesign, design, washout_tick
+from .washout import ATTITUDE, C_WHEELS, N_STATE, P_MODE, WashoutDesign, design, preset_pose, washout_tick
 
 
 @dataclass
@@ -97,6 +97,11 @@ class CueingEngine:
         _tick(self.conditioner.segment, tau, self._u, self.st, d.fb, d.fa, self.fz, d.prm, self.G, self.out)
         return self.out
 
+    def preset(self, q_WC, p, v, a, Omega) -> None:
+        """Pick the platform up where it is (after a restart): the next tick starts from
+        this cockpit attitude, gantry state [m, m/s, m/s^2] and sphere rate [rad/s] in W."""
+        preset_pose(self.st, q_WC, p, v, a, Omega)
+
     @property
     def clamp_count(self) -> int:
         """How often the last-resort position clamp acted (must stay 0)."""
@@ -140,16 +145,23 @@ def replay(cfg: PlatformConfig, rec: VehicleRecording) -> np.ndarray:
     return np.concatenate([c.copy() for c in replay_chunks(cfg, rec)])
 
 
-def stream(cfg: PlatformConfig, rec: VehicleRecording) -> np.ndarray:
-    """The streaming path over a recording (a sample is pushed once control time reaches
-    it), for tests and for comparison with :func:`replay`."""
+def stream(cfg: PlatformConfig, rec: VehicleRecording, pushed_by_tick: np.ndarray | None = None,
+           n_ticks: int | None = None) -> np.ndarray:
+    """The streaming path over a recording, for tests and for comparison with :func:`replay`.
+
+    By default sample j is pushed once control time reaches it (as :func:`replay` does).
+    ``pushed_by_tick[k]``, if given, is how many samples had arrived before tick k (as a
+    live stage records it), which reproduces a live run exactly.
+    """
     eng = CueingEngine(cfg)
-    n = control_ticks(float(rec.t[0]), float(rec.t[-1]), eng.dt)
+    t0 = float(rec.t[0])
+    n = n_ticks if n_ticks is not None else control_ticks(t0, float(rec.t[-1]), eng.dt)
     out = np.empty((n, 1 + eng.n_out))
     j = 0
     for k in range(n):
-        tau = float(rec.t[0]) + k * eng.dt
-        while j < len(rec) and rec.t[j] <= tau + 1e-12:
+        tau = t0 + k * eng.dt
+        due = int(pushed_by_tick[k]) if pushed_by_tick is not None else None
+        while j < len(rec) and (rec.t[j] <= tau + 1e-12 if due is None else j < due):
             eng.push(float(rec.t[j]), rec.f_B[j], rec.w_B[j], rec.q_NB[j])
             j += 1
         out[k, 0] = tau

@@ -54,6 +54,7 @@ N_PARAMS = P_DC + 18
 
 # State vector
 S_Q, S_P, S_V, S_A, S_OM, S_TILT, S_INIT, S_CLAMPS = 0, 4, 7, 10, 13, 16, 18, 19
+INIT_FRESH, INIT_RUNNING, INIT_PRESET = 0.0, 1.0, 2.0
 N_STATE = 20
 
 # Command row: p(3) v(3) a(3) q_WC(4) Omega(3) Omega_dot(3) wheels(n)
@@ -175,10 +176,38 @@ def _steady(fb: np.ndarray, fa: np.ndarray, fz: np.ndarray, prm: np.ndarray, i: 
 @compiled
 def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np.ndarray,
                 prm: np.ndarray) -> None:
-    """Start in steady state on the first input: no start-up transient, gantry at home."""
+    """Start in steady state on the first input: no start-up transient, gantry at home.
+
+    With a preset pose (``S_INIT == INIT_PRESET``, see :func:`preset_pose`) the cockpit
+    attitude, gantry state and sphere rate are kept: a restarted stage picks the platform
+    up where it is, and the washout brings it on from there.
+    """
     mode = int(prm[P_MODE])
+    preset = st[S_INIT] == INIT_PRESET
     for i in range(3):
         _steady(fb, fa, fz, prm, F_TILT + i, f[i])
+    if preset:
+        q = (st[S_Q], st[S_Q + 1], st[S_Q + 2], st[S_Q + 3])
+        if mode == UNLIMITED:
+            d = qrotate_inv(q, UP_C)
+            wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
+            for i in range(3):
+                _steady(fb, fa, fz, prm, F_RATE + i, prm[P_RGAIN + i] * (w[i] - wd * d[i]))
+        elif mode == CLASSICAL:
+            # roll and pitch carried by the tilt state, heading by the yaw washout's output
+            st[S_TILT] = math.atan2(2 * (q[0] * q[1] + q[2] * q[3]), 1 - 2 * (q[1] ** 2 + q[2] ** 2))
+            st[S_TILT + 1] = math.asin(min(max(2 * (q[0] * q[2] - q[3] * q[1]), -1.0), 1.0))
+            psi = math.atan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
+            for i in range(3):
+                _steady(fb, fa, fz, prm, F_ANG + i, prm[P_RGAIN + i] * w[i])
+            fz[F_ANG + 2, 0] += psi
+        fW = qrotate(q, f)
+        for i in range(3):
+            u = prm[P_TGAIN + i] * (fW[i] + (G0 if i == 2 else 0.0))
+            for slot in (F_POS, F_VEL, F_ACC):
+                _steady(fb, fa, fz, prm, slot + i, u)
+        st[S_INIT] = 1.0
+        return
     if mode == UNLIMITED:
         # The cockpit starts already tilted onto the sustained specific force.
         tgt = _tilt_target(f[0], f[1], f[2], prm[P_TILT_GAIN])
@@ -208,6 +237,16 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
     st[S_INIT] = 1.0
 
 
+def preset_pose(st: np.ndarray, q_WC, p, v, a, Omega) -> None:
+    """Start the next tick from this platform state instead of home (a restart)."""
+    st[S_Q:S_Q + 4] = np.asarray(q_WC, dtype=float) / np.linalg.norm(q_WC)
+    st[S_P:S_P + 3] = p
+    st[S_V:S_V + 3] = v
+    st[S_A:S_A + 3] = a
+    st[S_OM:S_OM + 3] = Omega
+    st[S_INIT] = INIT_PRESET
+
+
 @compiled
 def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np.ndarray,
                  prm: np.ndarray, G: np.ndarray, out: np.ndarray) -> None:
@@ -215,7 +254,7 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
 
     State ``st`` and filter states ``fz`` are updated in place.
     """
-    if st[S_INIT] == 0.0:
+    if st[S_INIT] != INIT_RUNNING:
         _initialise(f, w, qv, st, fb, fa, fz, prm)
     dt = prm[P_DT]
     mode = int(prm[P_MODE])

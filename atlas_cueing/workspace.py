@@ -58,16 +58,10 @@ def _accel_bound(dv: float, A: float, J: float) -> float:
 
 
 @compiled
-def limit_axis(
-    p: float, v: float, a_prev: float,
-    p_d: float, v_d: float, a_d: float,
-    P: float, V: float, A: float, J: float,
-    kp: float, kv: float, dt: float,
-) -> tuple[float, float, float, int]:
-    """One tick of one axis. Returns (p, v, a, clamped); clamped = 1 only if the last-resort
-    position clamp acted (it never should: tests assert it)."""
-    # 1. track the washout's desired motion
-    a_ref = a_d + kp * (p_d - p) + kv * (v_d - v)
+def bounded_step(p: float, v: float, a_prev: float, a_ref: float, P: float, V: float, A: float, J: float,
+                 dt: float) -> tuple[float, float, float, int]:
+    """Steps 2-4: bound a_ref by the braking band, the jerk and the acceleration limits,
+    then integrate one tick. Returns (p, v, a, clamped)."""
     # 2. speed bounds from the stroke left on each side, and from the velocity limit
     v_hi = _speed_bound(P - p - abs(v) * dt, V, A, J)
     v_lo = -_speed_bound(P + p - abs(v) * dt, V, A, J)
@@ -97,3 +91,36 @@ def limit_axis(
     elif p_new < -P:
         p_new, v_new, clamped = -P, 0.0, 1
     return flush(p_new), flush(v_new), flush(a), clamped
+
+
+@compiled
+def limit_axis(
+    p: float, v: float, a_prev: float,
+    p_d: float, v_d: float, a_d: float,
+    P: float, V: float, A: float, J: float,
+    kp: float, kv: float, dt: float,
+) -> tuple[float, float, float, int]:
+    """One tick of one axis tracking the washout's desired motion. Returns (p, v, a,
+    clamped); clamped = 1 only if the last-resort position clamp acted (it never should:
+    tests assert it)."""
+    # 1. track the washout's desired motion
+    a_ref = a_d + kp * (p_d - p) + kv * (v_d - v)
+    return bounded_step(p, v, a_prev, a_ref, P, V, A, J, dt)
+
+
+@compiled
+def follow_axis(
+    p: float, v: float, a_prev: float,
+    p_c: float, v_c: float, a_c: float,
+    P: float, V: float, A: float, J: float,
+    kp: float, kv: float, dt: float,
+) -> tuple[float, float, float, int]:
+    """The drive-side check of a commanded state (p_c, v_c, a_c) one tick ahead.
+
+    The reference compares the command with where the axis would be after the tick under
+    the command's own acceleration, p + v dt + a_c dt^2 / 2 and v + a_c dt: a command
+    that is reachable within the limits passes through exactly (a = a_c); one that is not
+    (a restart, a bad message) is tracked smoothly, within the limits.
+    """
+    a_ref = a_c + kp * (p_c - (p + v * dt + 0.5 * a_c * dt * dt)) + kv * (v_c - (v + a_c * dt))
+    return bounded_step(p, v, a_prev, a_ref, P, V, A, J, dt)

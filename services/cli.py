@@ -1,0 +1,118 @@
+"""CLI commands of the service shells: serve, run, router, echo."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+STAGES = ("source", "cueing", "kinematics")
+
+
+def _setup_logging(stage: str) -> None:
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format=f"%(asctime)s {stage:>10} %(levelname)s %(message)s")
+
+
+def _cfg(args: argparse.Namespace):
+    from atlas_cueing.cli import _config
+
+    return _config(args.config)
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    _setup_logging(args.stage)
+    cfg = _cfg(args)
+    if args.source_file:
+        cfg = cfg.model_copy(update={"source": cfg.source.model_copy(update={"kind": "replay",
+                                                                             "replay_file": args.source_file})})
+    if args.fast:
+        cfg = cfg.model_copy(update={"source": cfg.source.model_copy(update={"realtime": False})})
+    kw = {"listen": args.zenoh_listen, "connect": args.zenoh_connect}
+    from .stage import Stage
+
+    stage: Stage
+    if args.stage == "source":
+        from .source import SourceStage
+
+        stage = SourceStage(cfg, state_dir=Path(args.state_dir) if args.state_dir else None, **kw)
+    elif args.stage == "cueing":
+        from .cueing import CueingStage
+
+        stage = CueingStage(cfg, **kw)
+    else:
+        from .kinematics import KinematicsStage
+
+        stage = KinematicsStage(cfg, **kw)
+    if args.duration is not None:
+        import threading
+
+        threading.Timer(args.duration, stage.stop_event.set).start()
+    return stage.serve()
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    _setup_logging("run")
+    from .runner import Supervisor, default_state_dir
+
+    cfg = _cfg(args)
+    state = Path(args.state_dir) if args.state_dir else default_state_dir()
+    sup = Supervisor(cfg, state, record_dir=Path(args.record) if args.record else None)
+    print(f"atlas-cueing: platform {cfg.platform_id}, stages {', '.join(sup.children)}; zenoh {sup.endpoint}; "
+          f"state in {state}", flush=True)
+    return sup.run(args.duration)
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    from .router import run_router
+
+    return run_router(_cfg(args).zenoh, args.listen or ["tcp/127.0.0.1:7447"])
+
+
+def cmd_echo(args: argparse.Namespace) -> int:
+    from .echo import run_echo
+
+    cfg = _cfg(args)
+    return run_echo(cfg.zenoh, args.key_expr, args.count, args.json, listen=args.zenoh_listen or None,
+                    connect=args.zenoh_connect or None, timeout_s=args.timeout)
+
+
+def _zenoh_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
+                   help="listen on this endpoint (repeatable; overrides zenoh.listen)")
+    p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
+                   help="connect to this endpoint (repeatable; overrides zenoh.connect)")
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    s = sub.add_parser("serve", help="run one stage: source, cueing or kinematics")
+    s.add_argument("stage", choices=STAGES)
+    s.add_argument("--config")
+    s.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    s.add_argument("--state-dir", default=None)
+    s.add_argument("--source-file", default=None, help="source: replay this vehicle CSV instead of JSBSim")
+    s.add_argument("--fast", action="store_true", help="source: as fast as possible instead of real time")
+    _zenoh_args(s)
+    s.set_defaults(func=cmd_serve)
+
+    r = sub.add_parser("run", help="the main job: every stage on loopback, supervised, with a live status")
+    r.add_argument("--config")
+    r.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    r.add_argument("--record", default=None, metavar="DIR", help="write each stream to a CSV in DIR")
+    r.add_argument("--state-dir", default=None)
+    r.set_defaults(func=cmd_run)
+
+    ro = sub.add_parser("router", help="a zenoh router (zenoh's own router mode), for setups across hosts")
+    ro.add_argument("--config")
+    ro.add_argument("--listen", action="append", default=None, metavar="ENDPOINT")
+    ro.set_defaults(func=cmd_router)
+
+    e = sub.add_parser("echo", help="print decoded messages of a key expression")
+    e.add_argument("key_expr", help="e.g. atlas/atlas1/motion/command or 'atlas/**'")
+    e.add_argument("--config")
+    e.add_argument("--count", type=int, default=None)
+    e.add_argument("--json", action="store_true", help="one JSON object a line")
+    e.add_argument("--timeout", type=float, default=None, help="give up after this many seconds of silence")
+    _zenoh_args(e)
+    e.set_defaults(func=cmd_echo)

@@ -1,0 +1,221 @@
+"""``atlas-cueing run``: every stage as its own process on loopback, supervised.
+
+Stages join a zenoh full mesh on free 127.0.0.1 ports (each listens on its own and
+connects to all the others, the supervisor included), so the run needs no router and
+two runs on one machine never meet. A stage that dies is restarted (with back-off) and
+the event logged; a one-line status shows rates, latency and drops; Ctrl-C, SIGTERM or
+``--duration`` stop everything cleanly.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import yaml
+
+from atlas_cueing import keys
+from atlas_cueing.config import PlatformConfig
+
+from .recorder import Recorder
+from .zsession import open_session
+
+log = logging.getLogger("atlas.run")
+
+#: Start order: the drives side first, so a (re)started cueing stage can ask it where the
+#: platform is; the source last.
+STAGE_ORDER = ("kinematics", "cueing", "source")
+
+
+def connect_args(flag: str, endpoints: list[str], own: str | None) -> list[str]:
+    """``flag e`` for every endpoint but one's own: each process connects to the others."""
+    out: list[str] = []
+    for e in endpoints:
+        if e != own:
+            out += [flag, e]
+    return out
+
+
+def free_ports(n: int) -> list[int]:
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
+@dataclass
+class Child:
+    stage: str
+    cmd: list[str]
+    proc: subprocess.Popen | None = None
+    restarts: int = 0
+    started: float = 0.0
+    backoff: float = 0.5
+    next_start: float = 0.0
+    exits: list[int] = field(default_factory=list)
+
+    def start(self) -> None:
+        self.proc = subprocess.Popen(self.cmd, stdin=subprocess.DEVNULL)
+        self.started = time.monotonic()
+
+
+class Supervisor:
+    def __init__(self, cfg: PlatformConfig, state_dir: Path, record_dir: Path | None = None,
+                 stages: tuple[str, ...] = STAGE_ORDER, extra_args: dict[str, list[str]] | None = None) -> None:
+        self.cfg = cfg
+        self.state_dir = Path(state_dir)
+        self.state_dir.mkdir(parents=True, exist_ok=True)
+        self.config_path = self.state_dir / "effective-config.yaml"
+        self.config_path.write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+        ports = free_ports(len(stages) + 1)
+        eps = [f"tcp/127.0.0.1:{p}" for p in ports]
+        self.endpoint = eps[-1]
+        self.children: dict[str, Child] = {}
+        for i, st in enumerate(stages):
+            cmd = [sys.executable, "-m", "atlas_cueing.cli", "serve", st, "--config", str(self.config_path),
+                   "--zenoh-listen", eps[i], *connect_args("--zenoh-connect", eps, eps[i]),
+                   "--state-dir", str(self.state_dir), *(extra_args or {}).get(st, [])]
+            self.children[st] = Child(st, cmd)
+        self.session = open_session(cfg.zenoh, listen=[self.endpoint], connect=eps[:-1])
+        self.status: dict[str, dict] = {}
+        self.alive: set[str] = set()
+        self.status_sub = self.session.declare_subscriber(keys.status(cfg.platform_id, "*"), self._on_status)
+        self.alive_sub = self.session.liveliness().declare_subscriber(
+            keys.alive(cfg.platform_id, "*"), self._on_alive, history=True)
+        self.recorder = Recorder(self.session, cfg.platform_id, record_dir) if record_dir else None
+        self.stop_event = threading.Event()
+
+    def _on_status(self, sample) -> None:
+        try:
+            st = json.loads(sample.payload.to_bytes())
+            self.status[st["stage"]] = st
+        except (ValueError, KeyError):
+            pass
+
+    def _on_alive(self, sample) -> None:
+        stage = str(sample.key_expr).rsplit("/", 1)[-1]
+        if str(sample.kind).endswith("PUT"):
+            self.alive.add(stage)
+        else:
+            self.alive.discard(stage)
+
+    def status_line(self) -> str:
+        parts = []
+        for st in self.children:
+            s = self.status.get(st)
+            c = self.children[st]
+            mark = "up" if st in self.alive else "down"
+            if s is None:
+                parts.append(f"{st} {mark}")
+                continue
+            lat = s.get("latency_us") or {}
+            drops = sum(v for k, v in s.get("counters", {}).items()
+                        if k in ("decode_errors", "out_of_order", "foreign_platform", "invalid_commands"))
+            txt = f"{st} {mark} {s.get('rate_hz', 0):.0f} Hz"
+            if lat:
+                txt += f" lat {lat['p50'] / 1000:.2f}/{lat['p99'] / 1000:.2f} ms"
+            if drops or s.get("gaps"):
+                txt += f" drops {drops} gaps {s.get('gaps', 0)}"
+            if s.get("stale"):
+                txt += " STALE"
+            if s.get("holding"):
+                txt += " HOLD"
+            if c.restarts:
+                txt += f" restarts {c.restarts}"
+            parts.append(txt)
+        return " | ".join(parts)
+
+    def supervise_once(self, now: float) -> None:
+        for c in self.children.values():
+            if c.proc is None:
+                if now >= c.next_start:
+                    c.start()
+                continue
+            rc = c.proc.poll()
+            if rc is None:
+                if now - c.started > 30.0:
+                    c.backoff = 0.5
+                continue
+            c.exits.append(rc)
+            c.restarts += 1
+            log.warning("stage %s exited with code %s; restarting in %.1f s (restart %d)",
+                        c.stage, rc, c.backoff, c.restarts)
+            c.proc = None
+            c.next_start = now + c.backoff
+            c.backoff = min(c.backoff * 2, 10.0)
+
+    def run(self, duration_s: float | None = None) -> int:
+        def stop(signum: int, _f: object) -> None:
+            self.stop_event.set()
+
+        signal.signal(signal.SIGINT, stop)
+        signal.signal(signal.SIGTERM, stop)
+        t_end = None if duration_s is None else time.monotonic() + duration_s
+        tty = sys.stdout.isatty()
+        next_line = 0.0
+        try:
+            for st in self.children.values():  # in start order, a beat apart
+                st.start()
+                time.sleep(0.3)
+            while not self.stop_event.is_set():
+                now = time.monotonic()
+                if t_end is not None and now >= t_end:
+                    break
+                self.supervise_once(now)
+                if now >= next_line:
+                    line = self.status_line()
+                    if tty:
+                        sys.stdout.write("\r\x1b[2K" + line)
+                    else:
+                        sys.stdout.write(line + "\n")
+                    sys.stdout.flush()
+                    next_line = now + (0.5 if tty else 5.0)
+                self.stop_event.wait(0.1)
+        finally:
+            self.shutdown()
+            if tty:
+                sys.stdout.write("\n")
+        return 0
+
+    def shutdown(self) -> None:
+        procs = [c.proc for c in self.children.values() if c.proc is not None]
+        for p in reversed(procs):  # source first
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + 5.0
+        for p in procs:
+            try:
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        if self.recorder is not None:
+            self.recorder.close()
+        self.session.close()
+        log.info("stopped: %s", ", ".join(f"{c.stage} restarts {c.restarts}" for c in self.children.values()))
+
+
+def default_state_dir() -> Path:
+    base = os.environ.get("XDG_STATE_HOME") or str(Path.home() / ".local" / "state")
+    try:
+        d = Path(base) / "atlas-cueing"
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+    except OSError:
+        return Path(tempfile.mkdtemp(prefix="atlas-cueing-"))

@@ -1,0 +1,154 @@
+"""What every stage shares: a zenoh session, a liveliness token, counters, a status
+stream, bounded error logs, and clean shutdown on SIGINT/SIGTERM."""
+
+from __future__ import annotations
+
+import collections
+import gc
+import json
+import logging
+import os
+import signal
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from atlas_cueing import keys
+from atlas_cueing.config import PlatformConfig
+
+from .zsession import open_session
+
+
+class LatencyWindow:
+    """The last N latencies [us], for p50/p99 in status."""
+
+    def __init__(self, n: int = 2000) -> None:
+        self.buf: collections.deque[float] = collections.deque(maxlen=n)
+
+    def add(self, us: float) -> None:
+        self.buf.append(us)
+
+    def summary(self) -> dict[str, float] | None:
+        if not self.buf:
+            return None
+        a = np.fromiter(self.buf, float)
+        return {"p50": float(np.percentile(a, 50)), "p99": float(np.percentile(a, 99)), "max": float(a.max())}
+
+
+class Stage:
+    """Base of a stage process. Subclasses set ``name`` and implement ``run``."""
+
+    name = "stage"
+
+    def __init__(self, cfg: PlatformConfig, listen: list[str] | None = None, connect: list[str] | None = None,
+                 config_revision: int = 0) -> None:
+        self.cfg = cfg
+        self.pid = cfg.platform_id
+        self.log = logging.getLogger(f"atlas.{self.name}")
+        self.session = open_session(cfg.zenoh, listen, connect)
+        self.token = self.session.liveliness().declare_token(keys.alive(self.pid, self.name))
+        self.status_pub = self.session.declare_publisher(keys.status(self.pid, self.name),
+                                                         encoding=zenoh.Encoding.APPLICATION_JSON)
+        self.stop_event = threading.Event()
+        self.counters: collections.Counter[str] = collections.Counter()
+        self.errors: collections.deque[str] = collections.deque(maxlen=10)
+        self.latency = LatencyWindow()
+        self.config_revision = config_revision
+        self.started = time.monotonic()
+        self._rate_count = 0
+        self._rate_t = time.monotonic()
+        self.rate_hz = 0.0
+        self._next_status = 0.0
+
+    # -- bookkeeping ------------------------------------------------------------------------
+
+    def error(self, kind: str, text: str) -> None:
+        """Count, log (rate-limited by the bounded deque) and keep the last errors."""
+        self.counters[kind] += 1
+        msg = f"{kind}: {text}"
+        if self.counters[kind] <= 5 or self.counters[kind] % 1000 == 0:
+            self.log.warning("%s (x%d)", msg, self.counters[kind])
+        self.errors.append(msg)
+
+    def count_output(self) -> None:
+        self._rate_count += 1
+
+    def extra_status(self) -> dict[str, Any]:
+        return {}
+
+    def maybe_publish_status(self, now: float | None = None) -> None:
+        now = time.monotonic() if now is None else now
+        if now < self._next_status:
+            return
+        self._next_status = now + 1.0 / self.cfg.stages.status_hz
+        span = now - self._rate_t
+        if span > 0:
+            self.rate_hz = self._rate_count / span
+        self._rate_count = 0
+        self._rate_t = now
+        status = {"stage": self.name, "platform_id": self.pid, "pid": os.getpid(), "rate_hz": self.rate_hz,
+                  "latency_us": self.latency.summary(), "counters": dict(self.counters),
+                  "last_errors": list(self.errors), "config_revision": self.config_revision,
+                  "uptime_s": now - self.started, **self.extra_status()}
+        try:
+            self.status_pub.put(json.dumps(status))
+        except zenoh.ZError as err:  # pragma: no cover - only at shutdown
+            self.log.debug("status not published: %s", err)
+
+    # -- lifecycle -------------------------------------------------------------------------
+
+    def run(self) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def close(self) -> None:
+        try:
+            self.token.undeclare()
+            self.session.close()
+        except zenoh.ZError:  # pragma: no cover
+            pass
+
+    def serve(self) -> int:
+        """Run until SIGINT/SIGTERM; always close the session."""
+
+        def stop(signum: int, _frame: object) -> None:
+            self.log.info("signal %d: stopping", signum)
+            self.stop_event.set()
+
+        signal.signal(signal.SIGINT, stop)
+        signal.signal(signal.SIGTERM, stop)
+        raise_priority(self.cfg.stages.nice, self.log)
+        self.log.info("started (platform %s, pid %d)", self.pid, os.getpid())
+        # What exists now lives for the whole run: keep the cyclic collector off it, and
+        # let it run rarely (a full collection is a multi-millisecond pause at 1 kHz).
+        gc.collect()
+        gc.freeze()
+        gc.set_threshold(50_000, 50, 100)
+        try:
+            self.run()
+        finally:
+            self.close()
+            self.log.info("stopped")
+        return 0
+
+
+def raise_priority(nice: int, log: logging.Logger) -> None:
+    """Run the control path ahead of batch work on the same machine (needs the right to;
+    without it the stage runs at normal priority and says so)."""
+    if nice >= 0:
+        return
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except OSError as err:
+        log.info("could not raise priority to nice %d (%s): running at normal priority", nice, err.strerror)
+
+
+def sleep_until(deadline: float, stop: threading.Event) -> None:
+    """Sleep to a monotonic deadline. No spinning: on a 2-core machine running five
+    processes a spin loop steals the core another stage needs; Linux wakes a sleeper
+    ~60 us late, which the absolute deadlines absorb (no drift)."""
+    left = deadline - time.monotonic()
+    if left > 0 and not stop.is_set():
+        time.sleep(left)
