@@ -15,7 +15,7 @@ $(BIN)/atlas-cueing: pyproject.toml
 	touch $@
 
 run: $(BIN)/atlas-cueing
-	$(BIN)/atlas-cueing kinematics report $(CONFIG)
+	$(BIN)/atlas-cueing run --config $(CONFIG)
 
 test: $(BIN)/atlas-cueing
 	$(BIN)/python -m pytest -q

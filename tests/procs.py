@@ -1,0 +1,133 @@
+"""Real processes on loopback for the shell tests: a zenoh full mesh on free ports."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import yaml
+import zenoh
+
+from atlas_cueing import keys
+from atlas_cueing.config import PlatformConfig, default_config
+from atlas_cueing.messages import DecodeError, decode_any
+from services.runner import connect_args, free_ports
+from services.zsession import open_session
+
+
+def make_config(tmp_path: Path, platform_id: str, **sections) -> tuple[PlatformConfig, Path]:
+    data = default_config().model_dump(mode="json")
+    data["platform_id"] = platform_id
+    for k, v in sections.items():
+        data.setdefault(k, {}).update(v)
+    cfg = PlatformConfig.model_validate(data)
+    path = tmp_path / f"{platform_id}.yaml"
+    path.write_text(yaml.safe_dump(cfg.model_dump(mode="json")))
+    return cfg, path
+
+
+class Collector:
+    """Decoded messages per key, in arrival order, with receipt times."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.msgs: dict[str, list] = defaultdict(list)
+        self.status: dict[str, dict] = {}
+        self.bad = 0
+
+    def on(self, sample: zenoh.Sample) -> None:
+        k = str(sample.key_expr)
+        payload = sample.payload.to_bytes()
+        if "/status/" in k:
+            with self.lock:
+                st = json.loads(payload)
+                self.status[st["stage"]] = st
+            return
+        try:
+            m = decode_any(payload)
+        except DecodeError:
+            with self.lock:
+                self.bad += 1
+            return
+        with self.lock:
+            self.msgs[k].append((time.monotonic(), m))
+
+    def get(self, key_expr: str) -> list:
+        with self.lock:
+            return [m for _, m in self.msgs[key_expr]]
+
+
+class Mesh:
+    """Endpoints for n processes; ``serve`` starts stages in it, ``session`` joins it."""
+
+    def __init__(self, n: int, cfg_path: Path, cwd: Path) -> None:
+        self.eps = [f"tcp/127.0.0.1:{p}" for p in free_ports(n)]
+        self.cfg_path = cfg_path
+        self.cwd = cwd
+        self.procs: list[subprocess.Popen] = []
+        self.sessions: list[zenoh.Session] = []
+        self.used = 0
+        self.logs: list[Path] = []
+
+    def _next(self) -> str:
+        ep = self.eps[self.used]
+        self.used += 1
+        return ep
+
+    def serve(self, stage: str, *extra: str, endpoint: str | None = None) -> subprocess.Popen:
+        ep = endpoint or self._next()
+        log = self.cwd / f"{stage}-{len(self.procs)}.log"
+        self.logs.append(log)
+        cmd = [sys.executable, "-m", "atlas_cueing.cli", "serve", stage, "--config", str(self.cfg_path),
+               "--zenoh-listen", ep, *connect_args("--zenoh-connect", self.eps, ep), "--state-dir", str(self.cwd),
+               *extra]
+        p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log.open("w"), stderr=subprocess.STDOUT,
+                             cwd=self.cwd, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        self.procs.append(p)
+        return p
+
+    def session(self, cfg: PlatformConfig) -> zenoh.Session:
+        ep = self._next()
+        s = open_session(cfg.zenoh, listen=[ep], connect=[e for e in self.eps if e != ep])
+        self.sessions.append(s)
+        return s
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in self.procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait()
+        for s in self.sessions:
+            s.close()
+
+    def log_text(self) -> str:
+        return "\n".join(f"--- {p.name}\n{p.read_text()}" for p in self.logs if p.exists())
+
+
+def wait_for(pred, timeout: float, what: str, step: float = 0.1) -> None:
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if pred():
+            return
+        time.sleep(step)
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+def alive_stages(session: zenoh.Session, platform_id: str) -> set[str]:
+    out = set()
+    for r in session.liveliness().get(keys.alive(platform_id, "*"), timeout=1.0):
+        if r.ok is not None:
+            out.add(str(r.ok.key_expr).rsplit("/", 1)[-1])
+    return out

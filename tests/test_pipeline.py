@@ -1,0 +1,279 @@
+"""The pipeline as processes: real zenoh sessions on loopback, real stages, real JSBSim."""
+
+from __future__ import annotations
+
+import random
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from atlas_cueing import keys
+from atlas_cueing.engine import VehicleRecording, stream
+from atlas_cueing.frames import G0
+from atlas_cueing.maneuvers import euler_columns, maneuver
+from atlas_cueing.messages import F_HELD, F_STALE_SOURCE, Header, MotionCommand, VehicleState
+from atlas_cueing.vehicle_io import write_vehicle_csv
+from tests.procs import Collector, Mesh, alive_stages, make_config, wait_for
+
+DT = 1e-3
+
+
+@pytest.fixture
+def pid() -> str:
+    return f"t{random.getrandbits(32):08x}"
+
+
+def subscribe_all(session, platform_id: str, col: Collector) -> list:
+    return [session.declare_subscriber(keys.key(platform_id, "**"), col.on)]
+
+
+def write_maneuver(tmp_path: Path, name: str, duration: float) -> Path:
+    rec = maneuver(name, duration_s=duration)
+    p = tmp_path / f"{name}.csv"
+    write_vehicle_csv(p, rec, euler_columns(rec))
+    return p
+
+
+def recording_of(states: list[VehicleState]) -> VehicleRecording:
+    return VehicleRecording(t=np.array([s.t_s for s in states]), f_B=np.array([s.f_B for s in states]),
+                            w_B=np.array([s.w_B for s in states]), q_NB=np.array([s.q_NB for s in states]))
+
+
+def motion_rows(cmds: list[MotionCommand]) -> np.ndarray:
+    return np.array([[*c.p, *c.v, *c.a, *c.q_WC, *c.Omega, *c.Omega_dot, *c.wheels] for c in cmds])
+
+
+def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, pid):
+    cfg, cfg_path = make_config(tmp_path, pid, stages={"source_timeout_ms": 300.0, "stale_blend_s": 0.5})
+    csv_path = write_maneuver(tmp_path, "coordinated_turn", 12.0)
+    mesh = Mesh(4, cfg_path, tmp_path)
+    col = Collector()
+    try:
+        s = mesh.session(cfg)
+        subs = subscribe_all(s, pid, col)  # noqa: F841
+        mesh.serve("kinematics")
+        mesh.serve("cueing")
+        wait_for(lambda: {"kinematics", "cueing"} <= alive_stages(s, pid), 60, "cueing and kinematics alive")
+        time.sleep(1.0)
+        mesh.serve("source", "--source-file", str(csv_path), "--duration", "6")
+        k_motion = keys.key(pid, keys.MOTION_COMMAND)
+        wait_for(lambda: any(c.flags & F_STALE_SOURCE for c in col.get(k_motion)), 60, "the source to go stale")
+        time.sleep(3.0)  # washing out
+        states = col.get(keys.key(pid, keys.VEHICLE_STATE))
+        motion = col.get(k_motion)
+        act = [a for a in col.get(keys.key(pid, keys.ACTUATOR_COMMAND)) if not a.flags & F_HELD]
+    finally:
+        mesh.close()
+    assert states, mesh.log_text()
+    live = [c for c in motion if not c.flags & F_STALE_SOURCE]
+    # commands at the control rate, on the control-time grid, none lost
+    assert [c.header.seq for c in motion] == list(range(motion[0].header.seq, motion[0].header.seq + len(motion)))
+    np.testing.assert_allclose(np.diff([c.t_s for c in motion]), DT, atol=1e-9)
+    span = live[-1].header.stamp_ns - live[0].header.stamp_ns
+    assert len(live) / (span * 1e-9) == pytest.approx(1000.0, rel=0.03)
+    # the live stage computed exactly what the core computes from the same input, pushed
+    # when it arrived (source_seq + 1 samples before each tick)
+    pushed = np.array([c.source_seq + 1 for c in live])
+    ref = stream(cfg, recording_of(states), pushed_by_tick=pushed, n_ticks=len(live))
+    np.testing.assert_allclose(motion_rows(live), ref[:, 1:], rtol=0, atol=1e-9)
+    # the drives got those commands through the drive-side check unchanged
+    by_seq = {c.header.seq: c for c in live}
+    n_checked = 0
+    for a in act:
+        c = next((m for m in live if m.t_s == a.t_s), None) if a.t_s not in by_seq else None
+        c = c or next((m for m in live if abs(m.t_s - a.t_s) < 1e-12), None)
+        if c is None:
+            continue
+        np.testing.assert_array_equal(a.axis_pos, c.p)
+        np.testing.assert_array_equal(a.axis_vel, c.v)
+        np.testing.assert_allclose(a.wheel_speed, c.wheels, atol=1e-12)
+        n_checked += 1
+    assert n_checked > 0.95 * len(live)
+    # a stale source washes the platform home smoothly, within the limits
+    stale = [c for c in motion if c.flags & F_STALE_SOURCE]
+    assert len(stale) > 2000
+    end = stale[-1]
+    assert np.abs(end.p).max() < 0.1 and np.abs(end.v).max() < 0.1
+    a = np.array([c.a for c in motion])
+    lim = cfg.gantry.limits
+    assert np.all(np.abs(np.diff(a, axis=0)) <= np.array(lim.jerk_m_s3) * DT * (1 + 1e-9))
+
+
+def test_garbage_on_every_subscribed_key_is_counted_and_dropped(tmp_path, pid):
+    cfg, cfg_path = make_config(tmp_path, pid)
+    mesh = Mesh(3, cfg_path, tmp_path)
+    col = Collector()
+    try:
+        s = mesh.session(cfg)
+        subs = subscribe_all(s, pid, col)  # noqa: F841
+        mesh.serve("kinematics")
+        mesh.serve("cueing")
+        wait_for(lambda: {"kinematics", "cueing"} <= alive_stages(s, pid), 60, "stages alive")
+        vpub = s.declare_publisher(keys.key(pid, keys.VEHICLE_STATE))
+        mpub = s.declare_publisher(keys.key(pid, keys.MOTION_COMMAND))
+        rng = np.random.default_rng(0)
+        good = VehicleState(Header(pid, 7, 0, time.time_ns()), 0.0, (0.0, 0.0, -G0), (0.0, 0.0, 0.0))
+        other = VehicleState(Header("intruder", 7, 0, time.time_ns()), 0.0, (0.0, 0.0, -G0), (0.0, 0.0, 0.0))
+        for i in range(300):
+            junk = rng.bytes(int(rng.integers(0, 300)))
+            vpub.put(junk)
+            mpub.put(junk)
+            vpub.put(b"AT\x09" + good.encode()[3:])  # a future schema version
+            vpub.put(other.encode())  # a message of another platform on our key
+            good.header.seq = i
+            good.t_s = i * 0.01
+            good.header.stamp_ns = time.time_ns()
+            vpub.put(good.encode())
+            time.sleep(0.01)
+
+        def counted() -> bool:
+            c = col.status.get("cueing", {}).get("counters", {})
+            k = col.status.get("kinematics", {}).get("counters", {})
+            return c.get("decode_errors", 0) >= 600 and c.get("received", 0) >= 300 and \
+                k.get("decode_errors", 0) >= 250
+
+        wait_for(counted, 10, "the garbage to be counted")
+        st_c, st_k = col.status.get("cueing", {}), col.status.get("kinematics", {})
+        alive = alive_stages(s, pid)
+        motion = col.get(keys.key(pid, keys.MOTION_COMMAND))
+    finally:
+        mesh.close()
+    assert {"kinematics", "cueing"} <= alive, mesh.log_text()
+    assert st_c["counters"]["decode_errors"] >= 600
+    assert st_c["counters"]["foreign_platform"] >= 290
+    assert st_k["counters"]["decode_errors"] >= 250
+    assert st_c["counters"]["received"] == 300  # the good ones all went through
+    assert len(motion) > 2000 and np.isfinite(motion_rows(motion)).all()
+
+
+def test_two_platforms_on_one_network_never_see_each_other(tmp_path):
+    ids = [f"a{random.getrandbits(24):06x}", f"b{random.getrandbits(24):06x}"]
+    cfgs = [make_config(tmp_path, i) for i in ids]
+    router_port = Mesh(1, cfgs[0][1], tmp_path).eps[0]
+    mesh_router = Mesh(0, cfgs[0][1], tmp_path)
+    import subprocess
+    import sys
+
+    router = subprocess.Popen([sys.executable, "-m", "atlas_cueing.cli", "router", "--listen", router_port],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    meshes = []
+    col = Collector()
+    try:
+        for cfg, path in cfgs:
+            m = Mesh(0, path, tmp_path)
+            m.eps = [router_port]
+            m.serve("cueing", endpoint="tcp/127.0.0.1:0")
+            meshes.append(m)
+        from services.zsession import open_session
+
+        s = open_session(cfgs[0][0].zenoh, listen=[], connect=[router_port])
+        mesh_router.sessions.append(s)
+        sub = s.declare_subscriber("atlas/**", col.on)  # noqa: F841
+        wait_for(lambda: all(alive_stages(s, i) == {"cueing"} for i in ids), 60, "both cueing stages")
+        pubs = {i: s.declare_publisher(keys.key(i, keys.VEHICLE_STATE)) for i in ids}
+        streams = {ids[0]: 111, ids[1]: 222}
+        for k in range(200):
+            for i in ids:
+                step = 0.0 if k < 50 else 1.0  # rest, then a surge step: forward for a, back for b
+                f = (step if i == ids[0] else -step, 0.0, -G0)
+                vs = VehicleState(Header(i, streams[i], k, time.time_ns()), k * 0.01, f, (0.0, 0.0, 0.0))
+                pubs[i].put(vs.encode())
+            time.sleep(0.01)
+        time.sleep(1.5)
+        motion = {i: col.get(keys.key(i, keys.MOTION_COMMAND)) for i in ids}
+    finally:
+        for m in meshes:
+            m.close()
+        mesh_router.close()
+        router.terminate()
+        router.wait(timeout=10)
+    for i in ids:
+        assert len(motion[i]) > 1000
+        assert {c.header.platform_id for c in motion[i]} == {i}
+        # each platform surges its own way: never the other's input
+        ax = np.array([c.a[0] for c in motion[i] if not c.flags & F_STALE_SOURCE])
+        onset = ax[np.flatnonzero(np.abs(ax) > 0.05)[0]]
+        assert (onset > 0) == (i == ids[0])
+
+
+def test_jsbsim_source_flies_and_publishes(tmp_path, pid):
+    cfg, cfg_path = make_config(tmp_path, pid)
+    mesh = Mesh(2, cfg_path, tmp_path)
+    col = Collector()
+    try:
+        s = mesh.session(cfg)
+        subs = subscribe_all(s, pid, col)  # noqa: F841
+        time.sleep(0.5)
+        p = mesh.serve("source", "--fast", "--duration", "4")
+        p.wait(timeout=60)
+        time.sleep(0.5)
+        states = col.get(keys.key(pid, keys.VEHICLE_STATE))
+    finally:
+        mesh.close()
+    assert len(states) > 2000, mesh.log_text()
+    t = np.array([v.t_s for v in states])
+    assert np.all(np.diff(t) > 0)
+    np.testing.assert_allclose(np.diff(t), 1 / 120, atol=1e-9)  # the sim rate, run fast
+    f = np.array([v.f_B for v in states[:600]])
+    assert f[:, 2].mean() == pytest.approx(-G0, abs=0.5)  # trimmed level flight: 1 g
+    q = np.array([v.q_NB for v in states])
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
+
+
+def test_run_supervises_a_killed_cueing_stage_restarts_and_resumes_without_a_jump(tmp_path, pid):
+    import csv
+    import json
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    csv_path = write_maneuver(tmp_path, "coordinated_turn", 50.0)
+    cfg, cfg_path = make_config(tmp_path, pid, source={"kind": "replay", "replay_file": str(csv_path)})
+    rec_dir = tmp_path / "rec"
+    run = subprocess.Popen([sys.executable, "-m", "atlas_cueing.cli", "run", "--config", str(cfg_path),
+                            "--duration", "60", "--record", str(rec_dir), "--state-dir", str(tmp_path / "state")],
+                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        first = run.stdout.readline()
+        endpoint = first.split("zenoh ")[1].split(";")[0]
+        from services.zsession import open_session
+
+        status: dict = {}
+        s = open_session(cfg.zenoh, listen=[], connect=[endpoint])
+        sub = s.declare_subscriber(keys.status(pid, "*"),  # noqa: F841
+                                   lambda smp: status.update({json.loads(smp.payload.to_bytes())["stage"]:
+                                                              json.loads(smp.payload.to_bytes())}))
+        wait_for(lambda: status.get("kinematics", {}).get("commands_seen", 0) > 3000, 90, "commands flowing")
+        victim = status["cueing"]["pid"]
+        os.kill(victim, signal.SIGKILL)
+        wait_for(lambda: status.get("cueing", {}).get("pid") not in (None, victim), 60, "a new cueing stage")
+        seen = status["kinematics"]["commands_seen"]
+        wait_for(lambda: status["kinematics"]["commands_seen"] > seen + 3000, 60, "commands flowing again")
+        s.close()
+        run.send_signal(signal.SIGINT)
+        out, err = run.communicate(timeout=30)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+    assert run.returncode == 0, err
+    assert "stage cueing exited" in err and "restarting" in err
+    assert "resuming from the platform state held by the drives" in err
+    assert "cueing up" in first + out or "cueing up" in out
+    rows = list(csv.DictReader((rec_dir / f"atlas_{pid}_actuator_command.csv").open()))
+    assert rows[0]["t"] and float(rows[0]["t"]) > 1e9
+    a = np.array([[float(r[k]) for k in ("x", "y", "z", "vx", "vy", "vz", "ax", "ay", "az", "w1", "w2", "w3")]
+                  for r in rows])
+    flags = np.array([int(float(r["flags"])) for r in rows])
+    assert np.array_equal(np.array([int(r["seq"]) for r in rows]), np.arange(len(rows)))  # one stream, no loss
+    held = np.flatnonzero(flags & F_HELD)
+    assert held.size > 50 and held.max() < len(rows) - 3000  # held while cueing was down, then resumed
+    lim = cfg.gantry.limits
+    d = np.abs(np.diff(a, axis=0))
+    assert np.all(d[:, 6:9] <= np.array(lim.jerk_m_s3) * DT * (1 + 1e-6)), "acceleration jumped"
+    assert np.all(d[:, 3:6] <= np.array(lim.acceleration_m_s2) * DT * (1 + 1e-6)), "velocity jumped"
+    assert np.all(d[:, 9:12] <= cfg.drives.max_wheel_accel_rad_s2 * DT * (1 + 1e-6)), "a wheel speed jumped"
+    assert np.all(np.abs(a[:, 0:3]) <= np.array(lim.position_m))
