@@ -153,6 +153,11 @@ class InputConditioner:
         self.segment = np.zeros(SEG_LEN)
         self.samples = 0
 
+    def retune(self, cfg: ConditioningConfig) -> None:
+        """New noise settings from the next sample on; the estimate carries over."""
+        self.cfg = cfg
+        self.q, self.r = noise_vectors(cfg)
+
     def update(self, t: float, z: np.ndarray, q_nb: np.ndarray) -> None:
         """A vehicle sample at t [s]: z = [f_B (3), w_B (3)], q_NB (4, scalar first)."""
         z = np.asarray(z, dtype=float)

@@ -244,6 +244,17 @@ class DrivesConfig(_Model):
     max_wheel_accel_rad_s2: float = Field(default=200.0, gt=0)
 
 
+class ApiConfig(_Model):
+    """The configuration REST API (the ``api`` stage)."""
+
+    host: str = "127.0.0.1"
+    port: int = Field(default=8000, ge=0, le=65535)
+    #: A file holding the bearer token for writes (else $ATLAS_CUEING_API_TOKEN, else one
+    #: is generated into the state directory by ``run`` / ``serve api``).
+    token_file: str | None = None
+    max_body_bytes: int = Field(default=65536, ge=1024, le=16 * 1024 * 1024)
+
+
 class PlatformConfig(_Model):
     """A whole Atlas platform. Sections are added by later features; unknown keys refused."""
 
@@ -258,6 +269,7 @@ class PlatformConfig(_Model):
     source: SourceConfig = Field(default_factory=SourceConfig)
     stages: StagesConfig = Field(default_factory=StagesConfig)
     drives: DrivesConfig = Field(default_factory=DrivesConfig)
+    api: ApiConfig = Field(default_factory=ApiConfig)
 
     @model_validator(mode="after")
     def _filters_below_nyquist(self) -> PlatformConfig:
@@ -296,6 +308,31 @@ def parse_config(data: Any, source: str = "config") -> PlatformConfig:
         raise ConfigError(f"{source}: invalid config\n{format_validation_error(err)}") from None
 
 
+#: Sections a running stage takes on live; the rest apply when the stage restarts.
+LIVE_SECTIONS = ("geometry", "gantry", "cueing", "conditioning", "perception", "drives", "stages")
+SECTIONS = tuple(k for k in PlatformConfig.model_fields if k != "platform_id")
+
+
+def drivable_problems(cfg: PlatformConfig) -> list[tuple[str, str]]:
+    """What makes a valid config unfit to drive the machine: (field, reason) pairs.
+
+    A singular geometry is a valid *description* (``kinematics report`` analyses it), but
+    no stage may drive a platform with it; nor with a filter that discretises unstable.
+    """
+    from .kinematics import analyse, geometry_from_config
+    from .washout import design
+
+    out: list[tuple[str, str]] = []
+    an = analyse(geometry_from_config(cfg.geometry))
+    if an.singular:
+        out.append(("geometry", "architecture-singular: " + "; ".join(an.reasons)))
+    try:
+        design(cfg)
+    except ValueError as err:
+        out.append(("cueing", f"filter design failed: {err}"))
+    return out
+
+
 def load_config(path: str | Path) -> PlatformConfig:
     """Load and validate a platform config from a YAML file."""
     p = Path(path)
@@ -310,7 +347,9 @@ def load_config(path: str | Path) -> PlatformConfig:
     return parse_config(data, str(p))
 
 
+DEFAULT_CONFIG_PATH = Path(__file__).with_name("data") / "default.yaml"
+
+
 def default_config() -> PlatformConfig:
     """The embedded default platform (the same file as ``configs/default.yaml``)."""
-    here = Path(__file__).with_name("data") / "default.yaml"
-    return load_config(here)
+    return load_config(DEFAULT_CONFIG_PATH)

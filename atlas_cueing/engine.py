@@ -16,7 +16,7 @@ from .conditioning import SEG_T, InputConditioner, condition_all, noise_vectors,
 from .config import PlatformConfig
 from .jit import compiled
 from .kinematics import geometry_from_config
-from .washout import ATTITUDE, C_WHEELS, N_STATE, P_MODE, WashoutDesign, design, preset_pose, washout_tick
+from .washout import ATTITUDE, C_WHEELS, N_STATE, P_MODE, WashoutDesign, design, preset_pose, retune, washout_tick
 
 
 @dataclass
@@ -97,10 +97,50 @@ class CueingEngine:
         _tick(self.conditioner.segment, tau, self._u, self.st, d.fb, d.fa, self.fz, d.prm, self.G, self.out)
         return self.out
 
+    def warm_up(self) -> None:
+        """Run every compiled entry point once on a scratch engine, so that nothing compiles
+        (seconds, on a cold cache) in the middle of a live run."""
+        from .frames import G0
+
+        scratch = CueingEngine(self.cfg)
+        for k in range(3):
+            scratch.push(k * 0.01, np.array([0.0, 0.0, -G0]), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
+            scratch.tick(k * 0.01)
+        scratch.reconfigure(self.cfg)
+        scratch.preset(np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
+        scratch.tick(0.03)
+
+    def reconfigure(self, cfg: PlatformConfig) -> None:
+        """Take a new config live, without a jump: filters retuned bumplessly, pose and
+        gantry state kept (the workspace manager carries the gantry onto the new desired
+        motion within its limits), new geometry from the next tick. ``rates`` must not
+        change (a new control rate needs a restart)."""
+        if cfg.rates.control_hz != self.cfg.rates.control_hz:
+            raise ValueError("rates.control_hz changes only with a restart")
+        new = design(cfg)
+        self.fz = retune(self.design.fb, self.fz, new, self.st)
+        self.design = new
+        self.geometry = geometry_from_config(cfg.geometry)
+        G = np.ascontiguousarray(self.geometry.G)
+        if G.shape != self.G.shape:
+            self.n_out = C_WHEELS + self.geometry.n
+            self.out = np.zeros(self.n_out)
+        self.G = G
+        self.conditioner.retune(cfg.conditioning)
+        self.cfg = cfg
+
     def preset(self, q_WC, p, v, a, Omega) -> None:
         """Pick the platform up where it is (after a restart): the next tick starts from
         this cockpit attitude, gantry state [m, m/s, m/s^2] and sphere rate [rad/s] in W."""
         preset_pose(self.st, q_WC, p, v, a, Omega)
+
+    def pose(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(q_WC, p, v, a, Omega) after the last tick."""
+        from .washout import S_A, S_OM, S_P, S_Q, S_V
+
+        st = self.st
+        return (st[S_Q:S_Q + 4].copy(), st[S_P:S_P + 3].copy(), st[S_V:S_V + 3].copy(), st[S_A:S_A + 3].copy(),
+                st[S_OM:S_OM + 3].copy())
 
     @property
     def clamp_count(self) -> int:

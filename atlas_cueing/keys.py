@@ -7,11 +7,13 @@ VEHICLE_STATE = "vehicle/state"
 MOTION_COMMAND = "motion/command"
 ACTUATOR_COMMAND = "actuator/command"
 PLATFORM_STATE = "platform/state"  # queryable of the kinematics stage: where the drives are
+ESTOP = "safety/estop"  # JSON {"estop": bool, "reason": str}; published and queryable by the api
 STATUS = "status"
 ALIVE = "alive"
 CONFIG = "config"
 
 STAGES = ("source", "cueing", "kinematics", "api")
+SERVICE_STAGES = ("kinematics", "cueing", "source")
 
 #: zenoh encodings: the fixed binary layouts of atlas_cueing.messages, schema named
 ENCODING_SCHEMA = {

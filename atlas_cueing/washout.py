@@ -54,8 +54,9 @@ N_PARAMS = P_DC + 18
 
 # State vector
 S_Q, S_P, S_V, S_A, S_OM, S_TILT, S_INIT, S_CLAMPS = 0, 4, 7, 10, 13, 16, 18, 19
+S_FU = 20  # the last input of each filter slot (N_FILTERS values), for bumpless retuning
 INIT_FRESH, INIT_RUNNING, INIT_PRESET = 0.0, 1.0, 2.0
-N_STATE = 20
+N_STATE = S_FU + 18
 
 # Command row: p(3) v(3) a(3) q_WC(4) Omega(3) Omega_dot(3) wheels(n)
 C_P, C_V, C_A, C_Q, C_OM, C_OMD, C_WHEELS = 0, 3, 6, 9, 13, 16, 19
@@ -169,6 +170,13 @@ def _classical_tilt_target(fl: float, k: float, max_rad: float) -> float:
 
 
 @compiled
+def _step(fb: np.ndarray, fa: np.ndarray, fz: np.ndarray, st: np.ndarray, i: int, x: float) -> float:
+    """Filter slot i steps on input x (kept in st for a bumpless retune)."""
+    st[S_FU + i] = x
+    return flt.tdf2_step(fb, fa, fz, i, x)
+
+
+@compiled
 def _steady(fb: np.ndarray, fa: np.ndarray, fz: np.ndarray, prm: np.ndarray, i: int, x: float) -> None:
     flt.tdf2_steady(fb, fa, fz, i, x, prm[P_DC + i] * x)
 
@@ -237,6 +245,24 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
     st[S_INIT] = 1.0
 
 
+def retune(old_fb: np.ndarray, old_fz: np.ndarray, new: WashoutDesign, st: np.ndarray) -> np.ndarray:
+    """Filter states for a new design that continue the old filters' outputs (bumpless).
+
+    Each new filter starts in its steady state for its last input x, shifted so that its
+    next output for that input equals what the old filter's would have been,
+    b0_old x + z0_old. Outputs stay continuous; the new dynamics take over from there.
+    The pose, gantry and tilt states in ``st`` carry over as they are.
+    """
+    fz = np.zeros_like(old_fz)
+    for i in range(N_FILTERS):
+        x = float(st[S_FU + i])
+        flt.tdf2_steady(new.fb, new.fa, fz, i, x, new.prm[P_DC + i] * x)
+        y_old = old_fb[i, 0] * x + old_fz[i, 0]
+        y_new = new.fb[i, 0] * x + fz[i, 0]
+        fz[i, 0] += y_old - y_new
+    return fz
+
+
 def preset_pose(st: np.ndarray, q_WC, p, v, a, Omega) -> None:
     """Start the next tick from this platform state instead of home (a restart)."""
     st[S_Q:S_Q + 4] = np.asarray(q_WC, dtype=float) / np.linalg.norm(q_WC)
@@ -260,9 +286,9 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
     mode = int(prm[P_MODE])
     q = (st[S_Q], st[S_Q + 1], st[S_Q + 2], st[S_Q + 3])
 
-    fl0 = flt.tdf2_step(fb, fa, fz, F_TILT, f[0])
-    fl1 = flt.tdf2_step(fb, fa, fz, F_TILT + 1, f[1])
-    fl2 = flt.tdf2_step(fb, fa, fz, F_TILT + 2, f[2])
+    fl0 = _step(fb, fa, fz, st, F_TILT, f[0])
+    fl1 = _step(fb, fa, fz, st, F_TILT + 1, f[1])
+    fl2 = _step(fb, fa, fz, st, F_TILT + 2, f[2])
 
     if mode == UNLIMITED:
         # "up" as seen in the cockpit, and where the sustained specific force wants it
@@ -276,12 +302,12 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
         k_tilt = rate / ang if ang > 1e-12 else 0.0
         # w_B = (w_B . d) d  [about the vertical: followed]  +  w_perp  [tilting: high-passed]
         wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
-        wc0 = wd * d[0] - k_tilt * rv[0] + flt.tdf2_step(
-            fb, fa, fz, F_RATE, prm[P_RGAIN] * (w[0] - wd * d[0]))
-        wc1 = wd * d[1] - k_tilt * rv[1] + flt.tdf2_step(
-            fb, fa, fz, F_RATE + 1, prm[P_RGAIN + 1] * (w[1] - wd * d[1]))
-        wc2 = wd * d[2] - k_tilt * rv[2] + flt.tdf2_step(
-            fb, fa, fz, F_RATE + 2, prm[P_RGAIN + 2] * (w[2] - wd * d[2]))
+        wc0 = wd * d[0] - k_tilt * rv[0] + _step(
+            fb, fa, fz, st, F_RATE, prm[P_RGAIN] * (w[0] - wd * d[0]))
+        wc1 = wd * d[1] - k_tilt * rv[1] + _step(
+            fb, fa, fz, st, F_RATE + 1, prm[P_RGAIN + 1] * (w[1] - wd * d[1]))
+        wc2 = wd * d[2] - k_tilt * rv[2] + _step(
+            fb, fa, fz, st, F_RATE + 2, prm[P_RGAIN + 2] * (w[2] - wd * d[2]))
         # q_WC <- q_WC exp(w_c dt): body-frame rotation over the tick
         q_new = qnormalize(qmul(q, qexp((wc0 * dt, wc1 * dt, wc2 * dt))))
     elif mode == CLASSICAL:
@@ -290,9 +316,9 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
         step = prm[P_TILT_RATE] * dt
         st[S_TILT] += min(max(ph_t - st[S_TILT], -step), step)
         st[S_TILT + 1] += min(max(th_t - st[S_TILT + 1], -step), step)
-        a0 = flt.tdf2_step(fb, fa, fz, F_ANG, prm[P_RGAIN] * w[0])
-        a1 = flt.tdf2_step(fb, fa, fz, F_ANG + 1, prm[P_RGAIN + 1] * w[1])
-        a2 = flt.tdf2_step(fb, fa, fz, F_ANG + 2, prm[P_RGAIN + 2] * w[2])
+        a0 = _step(fb, fa, fz, st, F_ANG, prm[P_RGAIN] * w[0])
+        a1 = _step(fb, fa, fz, st, F_ANG + 1, prm[P_RGAIN + 1] * w[1])
+        a2 = _step(fb, fa, fz, st, F_ANG + 2, prm[P_RGAIN + 2] * w[2])
         q_new = _q_from_euler(st[S_TILT] + a0, st[S_TILT + 1] + a1, a2)
     else:
         q_new = (qv[0], qv[1], qv[2], qv[3])
@@ -312,9 +338,9 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
     fW = qrotate(q_new, f)
     for i in range(3):
         u = prm[P_TGAIN + i] * (fW[i] + (G0 if i == 2 else 0.0))
-        p_d = flt.tdf2_step(fb, fa, fz, F_POS + i, u)
-        v_d = flt.tdf2_step(fb, fa, fz, F_VEL + i, u)
-        a_d = flt.tdf2_step(fb, fa, fz, F_ACC + i, u)
+        p_d = _step(fb, fa, fz, st, F_POS + i, u)
+        v_d = _step(fb, fa, fz, st, F_VEL + i, u)
+        a_d = _step(fb, fa, fz, st, F_ACC + i, u)
         p, v, a, clamped = limit_axis(
             st[S_P + i], st[S_V + i], st[S_A + i], p_d, v_d, a_d,
             prm[P_POS + i], prm[P_VEL + i], prm[P_ACC + i], prm[P_JERK + i],

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from pathlib import Path
 
-STAGES = ("source", "cueing", "kinematics")
+STAGES = ("source", "cueing", "kinematics", "api")
 
 
 def _setup_logging(stage: str) -> None:
@@ -41,10 +42,20 @@ def cmd_serve(args: argparse.Namespace) -> int:
         from .cueing import CueingStage
 
         stage = CueingStage(cfg, **kw)
-    else:
+    elif args.stage == "kinematics":
         from .kinematics import KinematicsStage
 
         stage = KinematicsStage(cfg, **kw)
+    else:
+        from .api_stage import ApiStage
+        from .runner import default_state_dir
+
+        if not args.config:
+            from atlas_cueing.cli import UsageError
+
+            raise UsageError("serve api: needs --config FILE (the file it persists accepted revisions to)")
+        stage = ApiStage(cfg, Path(args.config), Path(args.state_dir) if args.state_dir else default_state_dir(),
+                         port=args.api_port, **kw)
     if args.duration is not None:
         import threading
 
@@ -54,13 +65,31 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     _setup_logging("run")
+    from atlas_cueing.config import load_config
+
+    from .api import TOKEN_ENV, resolve_token
     from .runner import Supervisor, default_state_dir
 
-    cfg = _cfg(args)
     state = Path(args.state_dir) if args.state_dir else default_state_dir()
-    sup = Supervisor(cfg, state, record_dir=Path(args.record) if args.record else None)
+    state.mkdir(parents=True, exist_ok=True)
+    if args.config:
+        config_path = Path(args.config)
+    else:  # the embedded default, kept in the state directory so that accepted changes persist
+        config_path = state / "platform.yaml"
+        if not config_path.exists():
+            import shutil
+
+            from atlas_cueing.config import DEFAULT_CONFIG_PATH
+
+            shutil.copyfile(DEFAULT_CONFIG_PATH, config_path)
+    cfg = load_config(config_path)
+    token = resolve_token(cfg, state)
+    os.environ[TOKEN_ENV] = token  # for the api child only
+    port = cfg.api.port if args.api_port is None else args.api_port
+    sup = Supervisor(cfg, config_path, state, record_dir=Path(args.record) if args.record else None,
+                     extra_args={"api": ["--api-port", str(port)]})
     print(f"atlas-cueing: platform {cfg.platform_id}, stages {', '.join(sup.children)}; zenoh {sup.endpoint}; "
-          f"state in {state}", flush=True)
+          f"API http://{cfg.api.host}:{port}; config {config_path}; state in {state}", flush=True)
     return sup.run(args.duration)
 
 
@@ -93,6 +122,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--state-dir", default=None)
     s.add_argument("--source-file", default=None, help="source: replay this vehicle CSV instead of JSBSim")
     s.add_argument("--fast", action="store_true", help="source: as fast as possible instead of real time")
+    s.add_argument("--api-port", type=int, default=None, help="api: port (overrides api.port)")
     _zenoh_args(s)
     s.set_defaults(func=cmd_serve)
 
@@ -101,6 +131,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     r.add_argument("--record", default=None, metavar="DIR", help="write each stream to a CSV in DIR")
     r.add_argument("--state-dir", default=None)
+    r.add_argument("--api-port", type=int, default=None, help="port of the configuration API (default api.port)")
     r.set_defaults(func=cmd_run)
 
     ro = sub.add_parser("router", help="a zenoh router (zenoh's own router mode), for setups across hosts")

@@ -25,9 +25,19 @@ import numpy as np
 import zenoh
 
 from atlas_cueing import keys
+from atlas_cueing.config import PlatformConfig
 from atlas_cueing.engine import CueingEngine
 from atlas_cueing.frames import G0
-from atlas_cueing.messages import F_STALE_SOURCE, DecodeError, Header, MotionCommand, SequenceGate, VehicleState
+from atlas_cueing.messages import (
+    F_ESTOP,
+    F_STALE_SOURCE,
+    DecodeError,
+    Header,
+    MotionCommand,
+    SequenceGate,
+    VehicleState,
+)
+from atlas_cueing.safety import Limits, PlatformState
 
 from .stage import Stage, sleep_until
 from .zsession import binary_publisher
@@ -42,9 +52,11 @@ class CueingStage(Stage):
     def __init__(self, *args, **kw) -> None:
         super().__init__(*args, **kw)
         self.engine = CueingEngine(self.cfg)
+        self.engine.warm_up()
         self.dt = self.engine.dt
         self.lock = threading.Lock()
         self.deadline = time.monotonic()
+        self.live = False  # ticks start in run(), once the platform state is known
         self.sub = self.session.declare_subscriber(keys.key(self.pid, keys.VEHICLE_STATE), self._on_sample)
         self.pub = binary_publisher(self.session, self.pid, keys.MOTION_COMMAND)
         self.gate = SequenceGate()
@@ -63,6 +75,8 @@ class CueingStage(Stage):
         self.last_stale_push = -np.inf
         self.resume_preset = False
         self.latency_seq = -1
+        self.limits = Limits(self.cfg)
+        self.braking: PlatformState | None = None
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         """Runs on zenoh's thread: take the sample in and, if the next tick may run now
@@ -72,7 +86,7 @@ class CueingStage(Stage):
         payload = sample.payload.to_bytes()
         with self.lock:
             self.handle(rx, payload)
-            if self.engine.has_input and time.monotonic() >= self.deadline - self.dt:
+            if self.live and self.engine.has_input and time.monotonic() >= self.deadline - self.dt:
                 self.tick()
 
     @property
@@ -169,6 +183,7 @@ class CueingStage(Stage):
         self.preset_from_drives()
         with self.lock:
             self.deadline = time.monotonic()
+            self.live = True
         while not self.stop_event.is_set():
             sleep_until(self.deadline, self.stop_event)
             with self.lock:
@@ -185,12 +200,41 @@ class CueingStage(Stage):
                     self.deadline = now
             self.maybe_publish_status(now)
 
+    # -- live config and e-stop -------------------------------------------------------------
+
+    def on_config(self, cfg: PlatformConfig) -> None:
+        with self.lock:
+            self.engine.reconfigure(cfg)
+            self.limits = Limits(cfg)
+
+    def on_estop(self, on: bool) -> None:
+        pass  # the next tick sees self.estop
+
+    def brake_row(self) -> np.ndarray:
+        """E-stop: bring the commanded motion to rest at the limits, from where it was."""
+        if self.braking is None:
+            q, p, v, a, Om = self.engine.pose()
+            self.braking = PlatformState(p, v, a, q, Om)
+        s = self.braking
+        self.limits.brake(s)
+        G = self.limits.G
+        return np.concatenate([s.p, s.v, s.a, s.q, s.Omega, np.zeros(3), G @ s.Omega])
+
     def tick(self) -> None:
         """One control tick (caller holds the lock); the next deadline moves one period."""
         tau = self.tau
-        row = self.engine.tick(tau)
-        h = Header(self.pid, self.stream_id, self.seq, time.time_ns())
         flags = F_STALE_SOURCE if self.stale else 0
+        if self.estop:
+            row = self.brake_row()
+            flags |= F_ESTOP
+        else:
+            if self.braking is not None:  # released: resume from where the brake left it
+                s = self.braking
+                self.engine.preset(s.q, s.p, s.v, s.a, s.Omega)
+                self.braking = None
+                self.log.info("e-stop released: cueing resumes from rest")
+            row = self.engine.tick(tau)
+        h = Header(self.pid, self.stream_id, self.seq, time.time_ns())
         self.pub.put(MotionCommand.from_row(h, self.src_seq, self.src_stamp, tau, row, flags).encode())
         if not self.stale and self.src_seq != self.latency_seq:
             # latency of the first command computed from each vehicle state

@@ -22,8 +22,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import yaml
-
 from atlas_cueing import keys
 from atlas_cueing.config import PlatformConfig
 
@@ -34,7 +32,7 @@ log = logging.getLogger("atlas.run")
 
 #: Start order: the drives side first, so a (re)started cueing stage can ask it where the
 #: platform is; the source last.
-STAGE_ORDER = ("kinematics", "cueing", "source")
+STAGE_ORDER = ("api", "kinematics", "cueing", "source")
 
 
 def connect_args(flag: str, endpoints: list[str], own: str | None) -> list[str]:
@@ -76,13 +74,12 @@ class Child:
 
 
 class Supervisor:
-    def __init__(self, cfg: PlatformConfig, state_dir: Path, record_dir: Path | None = None,
+    def __init__(self, cfg: PlatformConfig, config_path: Path, state_dir: Path, record_dir: Path | None = None,
                  stages: tuple[str, ...] = STAGE_ORDER, extra_args: dict[str, list[str]] | None = None) -> None:
         self.cfg = cfg
         self.state_dir = Path(state_dir)
         self.state_dir.mkdir(parents=True, exist_ok=True)
-        self.config_path = self.state_dir / "effective-config.yaml"
-        self.config_path.write_text(yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False))
+        self.config_path = Path(config_path)
         ports = free_ports(len(stages) + 1)
         eps = [f"tcp/127.0.0.1:{p}" for p in ports]
         self.endpoint = eps[-1]

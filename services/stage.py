@@ -42,6 +42,8 @@ class Stage:
     """Base of a stage process. Subclasses set ``name`` and implement ``run``."""
 
     name = "stage"
+    #: Takes its config and e-stop state from the api stage (all but the api itself).
+    follows_api = True
 
     def __init__(self, cfg: PlatformConfig, listen: list[str] | None = None, connect: list[str] | None = None,
                  config_revision: int = 0) -> None:
@@ -62,6 +64,95 @@ class Stage:
         self._rate_t = time.monotonic()
         self.rate_hz = 0.0
         self._next_status = 0.0
+        self.estop = False
+        self.estop_reason = ""
+        self.pending_restart: list[str] = []
+        self.cfg_lock = threading.RLock()
+        self.applying_live = False  # becomes True once the stage runs: later configs apply live
+        if self.follows_api:
+            self.config_sub = self.session.declare_subscriber(keys.config(self.pid, "*"), self._on_config_sample)
+            self.safety_sub = self.session.declare_subscriber(keys.key(self.pid, keys.ESTOP),
+                                                              self._on_safety_sample)
+            self.fetch_live_config()
+            if self.config_revision == 0:  # no api yet: keep asking in the background
+                threading.Thread(target=self._keep_asking, daemon=True).start()
+
+    # -- live configuration and e-stop, from the api stage -------------------------------------
+
+    def _keep_asking(self) -> None:
+        while self.config_revision == 0 and not self.stop_event.wait(1.0):
+            self.fetch_live_config(timeout=0.5)
+
+    def fetch_live_config(self, timeout: float = 1.0) -> None:
+        """A stage that starts after the api takes the current config and e-stop state (and
+        one that started before it, as soon as it answers)."""
+        try:
+            for r in self.session.get(keys.config(self.pid, "*"), timeout=timeout):
+                if r.ok is not None:
+                    self._take_section(json.loads(r.ok.payload.to_bytes()), at_start=not self.applying_live)
+            for r in self.session.get(keys.key(self.pid, keys.ESTOP), timeout=timeout):
+                if r.ok is not None:
+                    st = json.loads(r.ok.payload.to_bytes())
+                    self.estop, self.estop_reason = bool(st["estop"]), st.get("reason", "")
+        except (zenoh.ZError, ValueError, KeyError, TypeError) as err:
+            self.error("config_query", str(err))
+
+    def _on_config_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            self._take_section(json.loads(sample.payload.to_bytes()), at_start=False)
+        except (ValueError, KeyError, TypeError) as err:
+            self.error("config_refused", f"unreadable config message: {err}")
+
+    def _take_section(self, msg: dict, at_start: bool) -> None:
+        from atlas_cueing.config import LIVE_SECTIONS, SECTIONS, PlatformConfig, drivable_problems
+
+        section, value, revision = msg["section"], msg["value"], int(msg["revision"])
+        if section not in SECTIONS:
+            raise ValueError(f"unknown section {section!r}")
+        with self.cfg_lock:
+            if revision < self.config_revision:
+                return
+            data = self.cfg.model_dump(mode="json")
+            data[section] = value
+            try:
+                cfg = PlatformConfig.model_validate(data)
+            except ValueError as err:
+                self.error("config_refused", f"revision {revision} {section}: {err}")
+                return
+            problems = drivable_problems(cfg)
+            if problems:
+                self.error("config_refused", f"revision {revision} {section}: {problems}")
+                return
+            same = cfg.model_dump()[section] == self.cfg.model_dump()[section]
+            if not at_start and section not in LIVE_SECTIONS:
+                if not same:
+                    self.pending_restart.append(section)
+                    self.log.info("revision %d: %s applies when this stage restarts", revision, section)
+                self.config_revision = revision
+                return
+            if not at_start and not same:
+                self.on_config(cfg)
+                self.log.info("revision %d: %s applied live", revision, section)
+            self.cfg = cfg
+            self.config_revision = revision
+
+    def on_config(self, cfg: PlatformConfig) -> None:
+        """Apply a validated new config live (subclasses; the default has nothing to do)."""
+
+    def _on_safety_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            st = json.loads(sample.payload.to_bytes())
+            on, reason = bool(st["estop"]), str(st.get("reason", ""))
+        except (ValueError, KeyError, TypeError) as err:
+            self.error("safety_refused", f"unreadable e-stop message: {err}")
+            return
+        if on != self.estop:
+            self.log.warning("E-STOP %s%s", "ENGAGED" if on else "released", f": {reason}" if reason else "")
+        self.estop, self.estop_reason = on, reason
+        self.on_estop(on)
+
+    def on_estop(self, on: bool) -> None:
+        """React to an e-stop change (subclasses)."""
 
     # -- bookkeeping ------------------------------------------------------------------------
 
@@ -92,6 +183,7 @@ class Stage:
         status = {"stage": self.name, "platform_id": self.pid, "pid": os.getpid(), "rate_hz": self.rate_hz,
                   "latency_us": self.latency.summary(), "counters": dict(self.counters),
                   "last_errors": list(self.errors), "config_revision": self.config_revision,
+                  "estop": self.estop, "pending_restart": sorted(set(self.pending_restart)),
                   "uptime_s": now - self.started, **self.extra_status()}
         try:
             self.status_pub.put(json.dumps(status))
@@ -126,6 +218,8 @@ class Stage:
         gc.collect()
         gc.freeze()
         gc.set_threshold(50_000, 50, 100)
+        with self.cfg_lock:
+            self.applying_live = True
         try:
             self.run()
         finally:

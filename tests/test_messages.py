@@ -56,9 +56,9 @@ def test_round_trip(msg):
 def test_layout_is_plain_little_endian_structs():
     """What a C decoder would do: fixed offsets, little endian."""
     b = motion(3).encode()
-    magic, version, mtype, pid, stream, seq, stamp = struct.unpack_from("<2sBB16sIQq", b, 0)
+    magic, version, mtype, pid, stream, seq, _stamp = struct.unpack_from("<2sBB16sIQq", b, 0)
     assert (magic, version, mtype, pid.rstrip(b"\0"), stream, seq) == (b"AT", 1, 2, b"atlas1", 0xDEADBEEF, 42)
-    src_seq, src_stamp, t = struct.unpack_from("<Qqd", b, 40)
+    src_seq, _src_stamp, t = struct.unpack_from("<Qqd", b, 40)
     assert (src_seq, t) == (41, 3.25)
     n = struct.unpack_from("<H", b, 40 + 180)[0]
     assert n == 3

@@ -161,7 +161,7 @@ def test_two_platforms_on_one_network_never_see_each_other(tmp_path):
     meshes = []
     col = Collector()
     try:
-        for cfg, path in cfgs:
+        for _cfg, path in cfgs:
             m = Mesh(0, path, tmp_path)
             m.eps = [router_port]
             m.serve("cueing", endpoint="tcp/127.0.0.1:0")
@@ -233,11 +233,17 @@ def test_run_supervises_a_killed_cueing_stage_restarts_and_resumes_without_a_jum
     csv_path = write_maneuver(tmp_path, "coordinated_turn", 50.0)
     cfg, cfg_path = make_config(tmp_path, pid, source={"kind": "replay", "replay_file": str(csv_path)})
     rec_dir = tmp_path / "rec"
+    from services.runner import free_ports
+
     run = subprocess.Popen([sys.executable, "-m", "atlas_cueing.cli", "run", "--config", str(cfg_path),
-                            "--duration", "60", "--record", str(rec_dir), "--state-dir", str(tmp_path / "state")],
+                            "--duration", "60", "--record", str(rec_dir), "--state-dir", str(tmp_path / "state"),
+                            "--api-port", str(free_ports(1)[0])],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        first = run.stdout.readline()
+        first = ""
+        while "zenoh tcp/" not in first:  # after the once-only API token announcement
+            first = run.stdout.readline()
+            assert first, run.stderr.read()
         endpoint = first.split("zenoh ")[1].split(";")[0]
         from services.zsession import open_session
 

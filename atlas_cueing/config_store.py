@@ -1,0 +1,200 @@
+"""Accepted configuration revisions: validated, numbered, persisted atomically.
+
+The store holds the current :class:`PlatformConfig` and its revision. A change (PUT or
+PATCH of a section, a rollback) is validated whole, by the same pydantic model as the
+CLI, and for fitness to drive the machine (:func:`config.drivable_problems`); a refused
+change leaves everything as it was. An accepted one is written
+
+1. to the config file it was loaded from, then
+2. to ``<state>/revisions/<n>.yaml``,
+
+each by a temporary file, fsync and rename (and fsync of the directory), so a kill -9 at
+any moment leaves the old file or the new one, never a torn one. On start the config file
+is the truth: if it differs from the newest recorded revision, it becomes a new one.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import ValidationError
+
+from .config import SECTIONS, PlatformConfig, drivable_problems
+
+
+class ChangeRefusedError(ValueError):
+    """A change that cannot be accepted. ``status`` is the HTTP code that says why."""
+
+    def __init__(self, status: int, detail: Any) -> None:
+        super().__init__(str(detail))
+        self.status = status
+        self.detail = detail
+
+
+def atomic_write(path: Path, text: str) -> None:
+    """Temporary file in the same directory, fsync, rename, fsync of the directory."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    dfd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dfd)
+    finally:
+        os.close(dfd)
+
+
+def to_yaml(cfg: PlatformConfig) -> str:
+    return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
+
+
+def merge_patch(target: Any, patch: Any) -> Any:
+    """RFC 7396 JSON merge patch: objects merge recursively, null deletes, else replace."""
+    if not isinstance(patch, dict):
+        return patch
+    out = dict(target) if isinstance(target, dict) else {}
+    for k, v in patch.items():
+        if v is None:
+            out.pop(k, None)
+        else:
+            out[k] = merge_patch(out.get(k), v)
+    return out
+
+
+@dataclass(frozen=True)
+class Revision:
+    number: int
+    config: PlatformConfig
+    time_s: float
+    change: str
+
+
+class ConfigStore:
+    """Thread-safe; every public method takes the lock."""
+
+    def __init__(self, config_path: Path, state_dir: Path) -> None:
+        self.path = Path(config_path)
+        self.rev_dir = Path(state_dir) / "revisions"
+        self.rev_dir.mkdir(parents=True, exist_ok=True)
+        self.lock = threading.RLock()
+        from .config import load_config
+
+        current = load_config(self.path)
+        revs = self._revision_numbers()
+        self.revision = revs[-1] if revs else 0
+        if not revs or (self.rev_dir / f"{self.revision}.yaml").read_text() != to_yaml(current):
+            self.revision += 1
+            atomic_write(self.rev_dir / f"{self.revision}.yaml", to_yaml(current))
+            self._log(self.revision, "loaded from " + str(self.path))
+        self.current = current
+
+    # -- history ---------------------------------------------------------------------------
+
+    def _revision_numbers(self) -> list[int]:
+        return sorted(int(p.stem) for p in self.rev_dir.glob("*.yaml") if p.stem.isdigit())
+
+    def _log(self, n: int, change: str) -> None:
+        with (self.rev_dir / "log.txt").open("a") as fh:
+            fh.write(f"{n}\t{time.time():.3f}\t{change}\n")
+            fh.flush()
+            os.fsync(fh.fileno())
+
+    def history(self) -> list[dict]:
+        with self.lock:
+            notes: dict[int, tuple[float, str]] = {}
+            log = self.rev_dir / "log.txt"
+            if log.exists():
+                for line in log.read_text().splitlines():
+                    parts = line.split("\t", 2)
+                    if len(parts) == 3 and parts[0].isdigit():
+                        notes[int(parts[0])] = (float(parts[1]), parts[2])
+            return [{"revision": n, "time_s": notes.get(n, (None, ""))[0], "change": notes.get(n, (None, ""))[1]}
+                    for n in self._revision_numbers()]
+
+    def get_revision(self, n: int) -> PlatformConfig:
+        p = self.rev_dir / f"{n}.yaml"
+        if not p.exists():
+            raise ChangeRefusedError(404, f"no revision {n}")
+        return PlatformConfig.model_validate(yaml.safe_load(p.read_text()))
+
+    # -- changes ---------------------------------------------------------------------------
+
+    def check_revision(self, expected: int | None) -> None:
+        if expected is not None and expected != self.revision:
+            raise ChangeRefusedError(412, f"revision {expected} is stale: the current revision is {self.revision}")
+
+    def candidate(self, data: dict) -> PlatformConfig:
+        """Validate a whole config as if it were loaded, and for driving the machine."""
+        try:
+            cfg = PlatformConfig.model_validate(data)
+        except ValidationError as err:
+            raise ChangeRefusedError(422, [{"field": ".".join(str(x) for x in e["loc"]) or "(top level)",
+                                       "reason": e["msg"].removeprefix("Value error, ")}
+                                      for e in err.errors()]) from None
+        problems = drivable_problems(cfg)
+        if problems:
+            raise ChangeRefusedError(422, [{"field": f, "reason": r} for f, r in problems])
+        if cfg.platform_id != self.current.platform_id:
+            raise ChangeRefusedError(422, [{"field": "platform_id",
+                                            "reason": "the platform id cannot change while running"}])
+        return cfg
+
+    def propose(self, section: str, body: Any, patch: bool) -> PlatformConfig:
+        """The config a PUT (patch=False) or PATCH of ``section`` would give; nothing changes."""
+        if section not in SECTIONS:
+            raise ChangeRefusedError(404, f"unknown section {section!r}; sections are: {', '.join(SECTIONS)}")
+        if not isinstance(body, dict):
+            why = f"expected an object, got {type(body).__name__}"
+            raise ChangeRefusedError(422, [{"field": section, "reason": why}])
+        with self.lock:
+            data = self.current.model_dump(mode="json")
+            data[section] = merge_patch(data.get(section) or {}, body) if patch else body
+            return self.candidate(data)
+
+    def accept(self, cfg: PlatformConfig, change: str, expected: int | None = None) -> int:
+        """Make ``cfg`` the current revision (file first, then history); returns its number."""
+        with self.lock:
+            self.check_revision(expected)
+            n = self.revision + 1
+            text = to_yaml(cfg)
+            atomic_write(self.path, text)
+            atomic_write(self.rev_dir / f"{n}.yaml", text)
+            self._log(n, change)
+            self.revision, self.current = n, cfg
+            return n
+
+    def apply(self, section: str, body: Any, patch: bool, expected: int | None) -> int:
+        with self.lock:
+            self.check_revision(expected)
+            cfg = self.propose(section, body, patch)
+            return self.accept(cfg, f"{'PATCH' if patch else 'PUT'} {section}", expected)
+
+    def rollback(self, n: int, expected: int | None) -> int:
+        with self.lock:
+            self.check_revision(expected)
+            cfg = self.candidate(self.get_revision(n).model_dump(mode="json"))
+            return self.accept(cfg, f"rollback to {n}", expected)
+
+
+def section_dump(cfg: PlatformConfig, section: str) -> Any:
+    return cfg.model_dump(mode="json")[section]
+
+
+def format_refusal(err: ChangeRefusedError) -> str:
+    if isinstance(err.detail, list):
+        return "; ".join(f"{d['field']}: {d['reason']}" for d in err.detail)
+    return str(err.detail)

@@ -1,0 +1,45 @@
+"""The ``api`` stage: the FastAPI app under uvicorn, with the stage's zenoh session."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import uvicorn
+
+from atlas_cueing.config_store import ConfigStore
+
+from .api import Bus, create_app, resolve_token
+from .stage import Stage
+
+
+class ApiStage(Stage):
+    name = "api"
+    follows_api = False
+
+    def __init__(self, cfg, config_path: Path, state_dir: Path, port: int | None = None, **kw) -> None:
+        super().__init__(cfg, **kw)
+        self.store = ConfigStore(config_path, state_dir)
+        self.cfg = self.store.current
+        self.config_revision = self.store.revision
+        self.api_token = resolve_token(self.cfg, state_dir)
+        self.bus = Bus(self.session, self.pid, self.store, state_dir)
+        self.app = create_app(self.store, self.bus, self.api_token)
+        self.port = self.cfg.api.port if port is None else port
+        self.server = uvicorn.Server(uvicorn.Config(self.app, host=self.cfg.api.host, port=self.port,
+                                                    log_level="warning", access_log=False))
+
+    def extra_status(self) -> dict:
+        self.config_revision = self.store.revision
+        return {"port": self.port, "estop": self.bus.estop["estop"]}
+
+    def run(self) -> None:
+        def watch() -> None:
+            while not self.stop_event.wait(0.2):
+                self.maybe_publish_status()
+            self.server.should_exit = True
+
+        threading.Thread(target=watch, daemon=True).start()
+        self.log.info("serving on http://%s:%d (OpenAPI at /docs)", self.cfg.api.host, self.port)
+        self.server.run()
+        self.stop_event.set()

@@ -1,0 +1,213 @@
+"""The API as a real uvicorn server on a free loopback port, with real zenoh stages."""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import threading
+import time
+
+import httpx
+import numpy as np
+import pytest
+import yaml
+
+from atlas_cueing import keys
+from atlas_cueing.config import load_config
+from atlas_cueing.frames import G0, rotation_matrix
+from atlas_cueing.messages import F_ESTOP, Header, VehicleState
+from services.api import TOKEN_ENV
+from services.runner import free_ports
+from tests.procs import Collector, Mesh, alive_stages, make_config, wait_for
+
+TOKEN = "live-test-token-0123456789"
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+DT = 1e-3
+
+
+@pytest.fixture
+def pid() -> str:
+    return f"l{random.getrandbits(32):08x}"
+
+
+@pytest.fixture(autouse=True)
+def token_env(monkeypatch):
+    monkeypatch.setenv(TOKEN_ENV, TOKEN)
+
+
+class Vehicle(threading.Thread):
+    """A vehicle at rest, then in a sustained 0.3 g surge from t = 2 s, at 100 Hz (cueing
+    starts in the steady state of the first input it ticks on: the step must come after)."""
+
+    def __init__(self, session, platform_id: str) -> None:
+        super().__init__(daemon=True)
+        self.pub = session.declare_publisher(keys.key(platform_id, keys.VEHICLE_STATE))
+        self.pid = platform_id
+        self.stop = threading.Event()
+
+    def run(self) -> None:
+        import zenoh
+
+        k = 0
+        while not self.stop.is_set():
+            t = k * 0.01
+            fx = 0.3 * G0 if t > 2.0 else 0.0
+            try:
+                self.pub.put(VehicleState(Header(self.pid, 5, k, time.time_ns()), t, (fx, 0.0, -G0),
+                                          (0.0, 0.0, 0.0)).encode())
+            except zenoh.ZError:
+                return  # the session closed under us: the test is over
+            k += 1
+            time.sleep(0.01)
+
+
+def pitch_deg(cmds) -> np.ndarray:
+    R = rotation_matrix(np.array([c.q_WC for c in cmds]))
+    return np.degrees(np.arcsin(np.clip(-R[:, 2, 0], -1, 1)))
+
+
+def start_live(tmp_path, pid, n_extra: int = 1):
+    cfg, cfg_path = make_config(tmp_path, pid)
+    port = free_ports(1)[0]
+    mesh = Mesh(3 + n_extra, cfg_path, tmp_path)
+    mesh.serve("api", "--api-port", str(port))
+    mesh.serve("kinematics")
+    mesh.serve("cueing")
+    return cfg, cfg_path, mesh, f"http://127.0.0.1:{port}"
+
+
+def test_a_patch_reaches_the_running_cueing_stage_and_changes_its_output(tmp_path, pid):
+    cfg, cfg_path, mesh, url = start_live(tmp_path, pid)
+    col = Collector()
+    try:
+        s = mesh.session(cfg)
+        sub = s.declare_subscriber(keys.key(pid, "**"), col.on)  # noqa: F841
+        wait_for(lambda: {"api", "kinematics", "cueing"} <= alive_stages(s, pid), 60, "stages alive")
+        wait_for(lambda: _up(url), 30, "the api to answer")
+        veh = Vehicle(s, pid)
+        veh.start()
+        time.sleep(6.5)  # the cockpit pitches up at 3 deg/s towards atan(0.3)
+        before = col.get(keys.key(pid, keys.MOTION_COMMAND))
+        r = httpx.patch(url + "/api/v1/config/cueing", json={"tilt": {"gain": 0.0}}, headers=AUTH)
+        assert r.status_code == 200, r.text
+        wait_for(lambda: col.status.get("cueing", {}).get("config_revision") == 2, 30, "cueing on revision 2")
+        time.sleep(4.0)
+        veh.stop.set()
+        motion = col.get(keys.key(pid, keys.MOTION_COMMAND))
+        status = httpx.get(url + "/api/v1/status").json()
+    finally:
+        mesh.close()
+    assert r.json()["revision"] == 2
+    assert status["stages"]["cueing"]["alive"] and status["stages"]["cueing"]["config_revision"] == 2
+    p = pitch_deg(motion)
+    k0 = len(before)
+    assert p[k0 - 1] > 8.0  # pitched up by the sustained surge
+    assert p[-1] < p[k0 - 1] - 8.0  # tilt gain 0: the cockpit levels again, at the tilt-rate limit
+    assert np.abs(np.diff(p)).max() <= 3.0 * DT * 1.01  # deg per tick: no jump at the change
+    a = np.array([c.a for c in motion])
+    assert np.all(np.abs(np.diff(a, axis=0)) <= np.array(cfg.gantry.limits.jerk_m_s3) * DT * (1 + 1e-9))
+    assert load_config(cfg_path).cueing.tilt.gain == 0.0
+
+
+def test_a_singular_geometry_changes_nothing_anywhere(tmp_path, pid):
+    cfg, cfg_path, mesh, url = start_live(tmp_path, pid)
+    col = Collector()
+    try:
+        s = mesh.session(cfg)
+        sub = s.declare_subscriber(keys.key(pid, "**"), col.on)  # noqa: F841
+        wait_for(lambda: {"api", "kinematics", "cueing"} <= alive_stages(s, pid), 60, "stages alive")
+        wait_for(lambda: "cueing" in col.status and "kinematics" in col.status, 10, "status")
+        before = cfg_path.read_bytes()
+        body = {"ring": {"beta_deg": [0, 120, 120], "r1x": 0.7, "r1z": -0.7, "rz": 0.1}}
+        r = httpx.put(url + "/api/v1/config/geometry", json=body, headers=AUTH)
+        time.sleep(1.5)
+        st = dict(col.status)
+    finally:
+        mesh.close()
+    assert r.status_code == 422 and "coincident" in r.text
+    assert cfg_path.read_bytes() == before
+    assert st["cueing"]["config_revision"] == 1 and st["kinematics"]["config_revision"] == 1
+
+
+def test_estop_brings_everything_to_rest_and_release_resumes(tmp_path, pid):
+    cfg, _cfg_path, mesh, url = start_live(tmp_path, pid)
+    col = Collector()
+    try:
+        s = mesh.session(cfg)
+        sub = s.declare_subscriber(keys.key(pid, "**"), col.on)  # noqa: F841
+        wait_for(lambda: {"api", "kinematics", "cueing"} <= alive_stages(s, pid), 60, "stages alive")
+        veh = Vehicle(s, pid)
+        veh.start()
+        k_act = keys.key(pid, keys.ACTUATOR_COMMAND)
+        wait_for(lambda: any(abs(a.axis_vel[0]) > 0.05 for a in col.get(k_act)[-50:]), 30, "the gantry moving")
+        assert httpx.post(url + "/api/v1/safety/estop", json={"reason": "test"}).status_code == 401
+        r = httpx.post(url + "/api/v1/safety/estop", json={"reason": "test"}, headers=AUTH)
+        assert r.status_code == 200
+        time.sleep(3.0)
+        status = httpx.get(url + "/api/v1/status").json()
+        httpx.post(url + "/api/v1/safety/release", headers=AUTH)
+        time.sleep(2.0)
+        veh.stop.set()
+        act = col.get(keys.key(pid, keys.ACTUATOR_COMMAND))
+        motion = col.get(keys.key(pid, keys.MOTION_COMMAND))
+    finally:
+        mesh.close()
+    assert status["safety"]["estop"] and status["stages"]["cueing"]["estop"] and status["stages"]["kinematics"]["estop"]
+    flags = np.array([a.flags for a in act])
+    stopped = np.flatnonzero(flags & F_ESTOP)
+    assert stopped.size > 1500
+    v = np.array([a.axis_vel for a in act])
+    w = np.array([a.wheel_speed for a in act])
+    lim = cfg.gantry.limits
+    assert np.abs(v[stopped[0]]).max() > 1e-3  # it was moving when the e-stop came
+    assert np.all(np.abs(np.diff(v, axis=0)) <= np.array(lim.acceleration_m_s2) * DT * (1 + 1e-6))
+    assert np.all(np.abs(np.diff(w, axis=0)) <= cfg.drives.max_wheel_accel_rad_s2 * DT * (1 + 1e-6))
+    held = stopped[-500:]
+    assert np.abs(v[held]).max() < 1e-6 and np.abs(w[held]).max() < 1e-6  # at rest, holding
+    assert not np.any(flags[-200:] & F_ESTOP) and not any(m.flags & F_ESTOP for m in motion[-200:])  # released
+
+
+def test_kill_9_during_a_loop_of_writes_never_tears_the_file(tmp_path, pid):
+    _cfg, cfg_path = make_config(tmp_path, pid)
+    port = free_ports(1)[0]
+    url = f"http://127.0.0.1:{port}"
+    mesh = Mesh(1, cfg_path, tmp_path)
+    acked: list[int] = []
+    try:
+        p = mesh.serve("api", "--api-port", str(port))
+        wait_for(lambda: _up(url), 60, "the api")
+        stop_at = time.monotonic() + random.uniform(1.5, 3.0)
+        with httpx.Client(base_url=url, headers=AUTH, timeout=5) as c:
+            k = 0
+            try:
+                while True:
+                    if time.monotonic() > stop_at and k % 3 == 1:
+                        os.kill(p.pid, signal.SIGKILL)
+                    r = c.patch("/api/v1/config/gantry", json={"track_wn_rad_s": 4.0 + (k % 50) * 0.1})
+                    if r.status_code == 200:
+                        acked.append(r.json()["revision"])
+                    k += 1
+            except httpx.TransportError:
+                pass
+        p.wait(timeout=10)
+        # the file is whole and valid: the old revision or the new one
+        cfg_after = load_config(cfg_path)
+        for f in (tmp_path / "revisions").glob("*.yaml"):
+            yaml.safe_load(f.read_text())
+        p2 = mesh.serve("api", "--api-port", str(port), endpoint=mesh.eps[0])
+        wait_for(lambda: _up(url), 60, "the api after the restart")
+        got = httpx.get(url + "/api/v1/config").json()
+        p2.send_signal(signal.SIGTERM)
+    finally:
+        mesh.close()
+    assert len(acked) > 5
+    assert got["revision"] >= acked[-1]  # nothing acknowledged is lost
+    assert got["config"]["gantry"]["track_wn_rad_s"] == cfg_after.gantry.track_wn_rad_s
+
+
+def _up(url: str) -> bool:
+    try:
+        return httpx.get(url + "/healthz", timeout=1).status_code == 200
+    except httpx.TransportError:
+        return False
