@@ -16,7 +16,6 @@ is the truth: if it differs from the newest recorded revision, it becomes a new 
 from __future__ import annotations
 
 import os
-import tempfile
 import threading
 import time
 from dataclasses import dataclass
@@ -26,6 +25,7 @@ from typing import Any
 import yaml
 from pydantic import ValidationError
 
+from .atomic import atomic_write_text
 from .config import SECTIONS, PlatformConfig, drivable_problems
 
 
@@ -36,26 +36,6 @@ class ChangeRefusedError(ValueError):
         super().__init__(str(detail))
         self.status = status
         self.detail = detail
-
-
-def atomic_write(path: Path, text: str) -> None:
-    """Temporary file in the same directory, fsync, rename, fsync of the directory."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    dfd = os.open(path.parent, os.O_RDONLY)
-    try:
-        os.fsync(dfd)
-    finally:
-        os.close(dfd)
 
 
 def to_yaml(cfg: PlatformConfig) -> str:
@@ -98,7 +78,7 @@ class ConfigStore:
         self.revision = revs[-1] if revs else 0
         if not revs or (self.rev_dir / f"{self.revision}.yaml").read_text() != to_yaml(current):
             self.revision += 1
-            atomic_write(self.rev_dir / f"{self.revision}.yaml", to_yaml(current))
+            atomic_write_text(self.rev_dir / f"{self.revision}.yaml", to_yaml(current))
             self._log(self.revision, "loaded from " + str(self.path))
         self.current = current
 
@@ -171,8 +151,8 @@ class ConfigStore:
             self.check_revision(expected)
             n = self.revision + 1
             text = to_yaml(cfg)
-            atomic_write(self.path, text)
-            atomic_write(self.rev_dir / f"{n}.yaml", text)
+            atomic_write_text(self.path, text)
+            atomic_write_text(self.rev_dir / f"{n}.yaml", text)
             self._log(n, change)
             self.revision, self.current = n, cfg
             return n

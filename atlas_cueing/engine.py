@@ -150,6 +150,17 @@ class CueingEngine:
         return int(self.st[S_CLAMPS])
 
 
+def warm_compiled_code(cfg: PlatformConfig) -> None:
+    """Compile (or load from the cache) every compiled entry point the stages use, once,
+    before they start: several processes compiling at once on a cold cache take long."""
+    from .safety import Limits, PlatformState
+
+    CueingEngine(cfg).warm_up()
+    lim, s = Limits(cfg), PlatformState.home()
+    lim.follow(s, np.zeros(3), np.zeros(3), np.zeros(3))
+    lim.brake(s)
+
+
 def control_ticks(t_first: float, t_last: float, dt: float) -> int:
     return int(np.floor((t_last - t_first) / dt + 1e-9)) + 1
 

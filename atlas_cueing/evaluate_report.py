@@ -6,11 +6,11 @@ from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_write_text
 from .config import PlatformConfig
 from .engine import VehicleRecording, replay
 from .jsonutil import dumps
 from .perception import AXES, ROT_AXES, cockpit_signals, evaluate, perceived, vehicle_signals
-from .vehicle_io import atomic_write_text
 from .washout import C_P
 
 MODES = ("classical", "unlimited", "attitude")

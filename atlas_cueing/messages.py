@@ -65,6 +65,10 @@ class Header:
     stamp_ns: int
 
 
+def _pack_header(h: Header, mtype: int) -> bytes:
+    return HEADER.pack(MAGIC, SCHEMA_VERSION, mtype, _pid_bytes(h.platform_id), h.stream_id, h.seq, h.stamp_ns)
+
+
 def _finite(name: str, values) -> None:
     for v in values:
         if not math.isfinite(v):
@@ -114,9 +118,7 @@ class VehicleState:
     q_NB: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
 
     def encode(self) -> bytes:
-        h = self.header
-        return HEADER.pack(MAGIC, SCHEMA_VERSION, self.TYPE, _pid_bytes(h.platform_id), h.stream_id, h.seq,
-                           h.stamp_ns) + VEHICLE_BODY.pack(self.t_s, *self.f_B, *self.w_B, *self.q_NB)
+        return _pack_header(self.header, self.TYPE) + VEHICLE_BODY.pack(self.t_s, *self.f_B, *self.w_B, *self.q_NB)
 
     @classmethod
     def decode(cls, buf: bytes) -> VehicleState:
@@ -166,10 +168,8 @@ class MotionCommand:
         return HEADER.size + MOTION_BODY.size + 8 * n
 
     def encode(self) -> bytes:
-        h = self.header
         n = len(self.wheels)
-        return (HEADER.pack(MAGIC, SCHEMA_VERSION, self.TYPE, _pid_bytes(h.platform_id), h.stream_id, h.seq,
-                            h.stamp_ns)
+        return (_pack_header(self.header, self.TYPE)
                 + MOTION_BODY.pack(self.source_seq, self.source_stamp_ns, self.t_s, *self.p, *self.v, *self.a,
                                    *self.q_WC, *self.Omega, *self.Omega_dot, self.flags, n, 0)
                 + struct.pack(f"<{n}d", *self.wheels))
@@ -228,12 +228,10 @@ class ActuatorCommand:
         return HEADER.size + ACTUATOR_BODY.size + 16 * n
 
     def encode(self) -> bytes:
-        h = self.header
         n = len(self.wheel_speed)
         if len(self.wheel_accel) != n:
             raise ValueError("wheel_speed and wheel_accel differ in length")
-        return (HEADER.pack(MAGIC, SCHEMA_VERSION, self.TYPE, _pid_bytes(h.platform_id), h.stream_id, h.seq,
-                            h.stamp_ns)
+        return (_pack_header(self.header, self.TYPE)
                 + ACTUATOR_BODY.pack(self.source_seq, self.source_stamp_ns, self.t_s, *self.axis_pos,
                                      *self.axis_vel, *self.axis_acc, self.flags, n, 0)
                 + struct.pack(f"<{2 * n}d", *self.wheel_speed, *self.wheel_accel))

@@ -4,27 +4,15 @@ from __future__ import annotations
 
 import csv
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_write
 from .config import RingGeometry
 from .kinematics import latitude_sweep
 
 ISOTROPIC_LATITUDE_DEG = math.degrees(math.atan(math.sqrt(2.0)))
-
-
-def _atomic_write(path: Path, write) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(fd, "w" if path.suffix == ".csv" else "wb") as fh:
-            write(fh)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def write_sweep(ring: RingGeometry, out: Path, points: int = 80) -> tuple[Path, Path]:
@@ -41,7 +29,7 @@ def write_sweep(ring: RingGeometry, out: Path, points: int = 80) -> tuple[Path, 
         for i in range(len(lat)):
             w.writerow([f"{cols[k][i]:.9g}" for k in names])
 
-    _atomic_write(csv_path, write_csv)
+    atomic_write(csv_path, write_csv)
 
     import matplotlib
 
@@ -67,6 +55,6 @@ def write_sweep(ring: RingGeometry, out: Path, points: int = 80) -> tuple[Path, 
     fig.suptitle(f"Atlas ring, {len(ring.beta_deg)} wheels at {ring.beta_deg} deg; "
                  f"dotted: atan(sqrt 2) = {ISOTROPIC_LATITUDE_DEG:.4f} deg")
     fig.tight_layout()
-    _atomic_write(png_path, lambda fh: fig.savefig(fh, format="png", dpi=110))
+    atomic_write(png_path, lambda fh: fig.savefig(fh, format="png", dpi=110), binary=True)
     plt.close(fig)
     return csv_path, png_path

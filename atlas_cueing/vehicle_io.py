@@ -12,13 +12,12 @@ from __future__ import annotations
 
 import csv
 import math
-import os
-import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
 
+from .atomic import atomic_write_text
 from .engine import VehicleRecording
 from .frames import G0, quaternion_from_euler
 
@@ -98,22 +97,6 @@ def _check_row(p: Path, line: int, cols: list[str], vals: list[float]) -> None:
                              "is it in deg/s?")
         elif c in ATTITUDE and abs(v) > MAX_ANGLE_RAD:
             raise InputError(f"{p}: row {line}, column {c}: {v:g} rad is not a plausible angle")
-
-
-def atomic_write_text(path: Path, lines: Iterable[str]) -> None:
-    """Write a whole file or nothing: a temporary file, fsync, rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", newline="") as fh:
-            for s in lines:
-                fh.write(s)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def command_header(n_wheels: int) -> list[str]:

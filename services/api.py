@@ -31,8 +31,9 @@ from fastapi.responses import HTMLResponse, JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from atlas_cueing import keys
+from atlas_cueing.atomic import atomic_write_text
 from atlas_cueing.config import LIVE_SECTIONS, SECTIONS, PlatformConfig
-from atlas_cueing.config_store import ChangeRefusedError, ConfigStore, atomic_write
+from atlas_cueing.config_store import ChangeRefusedError, ConfigStore
 from atlas_cueing.jsonutil import finite_or_none
 from atlas_cueing.kinematics import geometry_from_config, report
 
@@ -124,7 +125,7 @@ class Bus:
 
     def set_estop(self, on: bool, reason: str) -> dict:
         self.estop = {"estop": on, "reason": reason, "time_s": time.time()}
-        atomic_write(self.estop_path, json.dumps(self.estop))
+        atomic_write_text(self.estop_path, json.dumps(self.estop))
         self.estop_pub.put(json.dumps(self.estop))
         return self.estop
 

@@ -166,6 +166,9 @@ class Supervisor:
         t_end = None if duration_s is None else time.monotonic() + duration_s
         tty = sys.stdout.isatty()
         next_line = 0.0
+        from atlas_cueing.engine import warm_compiled_code
+
+        warm_compiled_code(self.cfg)
         try:
             for st in self.children.values():  # in start order, a beat apart
                 st.start()

@@ -51,7 +51,7 @@ class Stage:
         self.pid = cfg.platform_id
         self.log = logging.getLogger(f"atlas.{self.name}")
         self.session = open_session(cfg.zenoh, listen, connect)
-        self.token = self.session.liveliness().declare_token(keys.alive(self.pid, self.name))
+        self.token: zenoh.LivelinessToken | None = None  # declared in serve(): alive means ready
         self.status_pub = self.session.declare_publisher(keys.status(self.pid, self.name),
                                                          encoding=zenoh.Encoding.APPLICATION_JSON)
         self.stop_event = threading.Event()
@@ -197,7 +197,8 @@ class Stage:
 
     def close(self) -> None:
         try:
-            self.token.undeclare()
+            if self.token is not None:
+                self.token.undeclare()
             self.session.close()
         except zenoh.ZError:  # pragma: no cover
             pass
@@ -220,6 +221,7 @@ class Stage:
         gc.set_threshold(50_000, 50, 100)
         with self.cfg_lock:
             self.applying_live = True
+        self.token = self.session.liveliness().declare_token(keys.alive(self.pid, self.name))
         try:
             self.run()
         finally:

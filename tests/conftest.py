@@ -20,6 +20,16 @@ def run_cli(*args: str, cwd: Path | None = None, timeout: float = 120) -> subpro
                           env={**os.environ, "PYTHONUNBUFFERED": "1"})
 
 
+@pytest.fixture(scope="session", autouse=True)
+def compiled_code_cache():
+    """Compile the core once for this checkout before any test starts stage processes (on
+    a cold cache each process would otherwise compile for seconds)."""
+    from atlas_cueing.config import default_config
+    from atlas_cueing.engine import warm_compiled_code
+
+    warm_compiled_code(default_config())
+
+
 @pytest.fixture
 def paper45_yaml(tmp_path: Path) -> Path:
     """The KINEMATICS.md reference case: R1X = cos 45, R1Z = -sin 45, r_z = 0.1 m."""

@@ -21,7 +21,7 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-
 def test_status_page_shows_live_status_and_config(tmp_path, monkeypatch):
     monkeypatch.setenv("ATLAS_CUEING_API_TOKEN", "page-test-token-0123456789")
     pid = f"w{random.getrandbits(24):06x}"
-    cfg, cfg_path = make_config(tmp_path, pid)
+    _cfg, cfg_path = make_config(tmp_path, pid)
     port = free_ports(1)[0]
     url = f"http://127.0.0.1:{port}/"
     mesh = Mesh(2, cfg_path, tmp_path)
