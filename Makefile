@@ -4,7 +4,8 @@
 PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
-CONFIG ?= configs/default.yaml
+# Empty: the embedded default, kept (and changed over the API) in the state directory.
+CONFIG ?=
 
 .PHONY: run test lint bench clean
 
@@ -15,7 +16,7 @@ $(BIN)/atlas-cueing: pyproject.toml
 	touch $@
 
 run: $(BIN)/atlas-cueing
-	$(BIN)/atlas-cueing run --config $(CONFIG)
+	$(BIN)/atlas-cueing run $(if $(CONFIG),--config $(CONFIG))
 
 test: $(BIN)/atlas-cueing
 	$(BIN)/python -m pytest -q

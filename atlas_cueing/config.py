@@ -230,6 +230,8 @@ class SourceConfig(_Model):
 class StagesConfig(_Model):
     #: No vehicle state for this long: cueing washes the platform back home.
     source_timeout_ms: float = Field(default=500.0, gt=0)
+    #: No valid motion command for this long: the drives brake to rest and hold.
+    command_timeout_ms: float = Field(default=50.0, ge=2, le=1000)
     #: Time to blend the input to neutral when the source goes stale [s].
     stale_blend_s: float = Field(default=1.0, gt=0)
     status_hz: float = Field(default=2.0, gt=0, le=50)

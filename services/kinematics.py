@@ -9,7 +9,7 @@ For each motion command, as it arrives (no extra tick of delay):
   acceleration or speed limit.
 
 The stage brings the platform to rest at its limits and holds it (``safety.Limits.brake``,
-published at the control rate) when no valid command has come for ``COMMAND_TIMEOUT_S``
+published at the control rate) when no valid command has come for ``stages.command_timeout_ms``
 (the cueing stage died, or sends garbage) and while the e-stop is engaged; the state it
 holds is served on ``atlas/<id>/platform/state``, so a restarted or released cueing stage
 resumes from it without a jump.
@@ -41,8 +41,6 @@ from atlas_cueing.safety import Limits, PlatformState, integrate_attitude
 
 from .stage import Stage, sleep_until
 from .zsession import binary_publisher
-
-COMMAND_TIMEOUT_S = 0.02
 
 
 class KinematicsStage(Stage):
@@ -153,7 +151,8 @@ class KinematicsStage(Stage):
             if not self.holding:
                 self.holding = True
                 self.counters["holds"] += 1
-                why = "e-stop" if self.estop else f"no valid motion command for {COMMAND_TIMEOUT_S * 1e3:.0f} ms"
+                why = "e-stop" if self.estop else \
+                    f"no valid motion command for {self.cfg.stages.command_timeout_ms:.0f} ms"
                 self.log.warning("%s: braking to rest and holding", why)
             Om_prev = self.state.Omega.copy()
             self.limits.brake(self.state)
@@ -170,7 +169,7 @@ class KinematicsStage(Stage):
         deadline = time.monotonic()
         while not self.stop_event.is_set():
             now = time.monotonic()
-            if self.estop or now - self.last_cmd > COMMAND_TIMEOUT_S:
+            if self.estop or now - self.last_cmd > self.cfg.stages.command_timeout_ms * 1e-3:
                 self.brake_tick()
                 deadline += self.dt
             else:

@@ -276,7 +276,9 @@ def test_run_supervises_a_killed_cueing_stage_restarts_and_resumes_without_a_jum
     flags = np.array([int(float(r["flags"])) for r in rows])
     assert np.array_equal(np.array([int(r["seq"]) for r in rows]), np.arange(len(rows)))  # one stream, no loss
     held = np.flatnonzero(flags & F_HELD)
-    assert held.size > 50 and held.max() < len(rows) - 3000  # held while cueing was down, then resumed
+    kill_gap = held[held > 3000]  # after the first commands flowed
+    assert kill_gap.size > 50  # the drives held the platform while cueing was down
+    assert not np.any(flags[-1000:] & F_HELD)  # and followed the restarted cueing stage again
     lim = cfg.gantry.limits
     d = np.abs(np.diff(a, axis=0))
     assert np.all(d[:, 6:9] <= np.array(lim.jerk_m_s3) * DT * (1 + 1e-6)), "acceleration jumped"

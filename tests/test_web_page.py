@@ -30,8 +30,9 @@ def test_status_page_shows_live_status_and_config(tmp_path, monkeypatch):
         mesh.serve("kinematics")
         wait_for(lambda: _up(url.rstrip("/")), 60, "the api")
         args = [CHROMIUM, *FLAGS, f"--user-data-dir={tmp_path / 'chrome'}", "--virtual-time-budget=4000"]
-        wait_for(lambda: "kinematics" in subprocess.run([*args, "--dump-dom", url], capture_output=True,
-                                                        text=True, timeout=60).stdout, 30, "the page to list stages")
+        up = '<td>kinematics</td><td class="up">up</td>'
+        wait_for(lambda: up in subprocess.run([*args, "--dump-dom", url], capture_output=True, text=True,
+                                              timeout=60).stdout, 60, "the page to show kinematics up", step=1.0)
         dom = subprocess.run([*args, "--dump-dom", url], capture_output=True, text=True, timeout=60).stdout
         shot = tmp_path / "page.png"
         subprocess.run([*args, f"--screenshot={shot}", "--window-size=1000,800", url], capture_output=True,
