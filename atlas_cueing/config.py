@@ -237,6 +237,8 @@ class StagesConfig(_Model):
     status_hz: float = Field(default=2.0, gt=0, le=50)
     #: Process priority of the stages (Unix nice; negative needs the privilege to raise it).
     nice: int = Field(default=-10, ge=-20, le=19)
+    #: SCHED_RR priority of the control stages (0: normal scheduling). Needs the privilege.
+    realtime_priority: int = Field(default=0, ge=0, le=99)
 
 
 class DrivesConfig(_Model):

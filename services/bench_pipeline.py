@@ -83,7 +83,7 @@ def bench_pipeline(cfg: PlatformConfig, duration_s: float = 30.0, rate_hz: float
 
     from .stage import raise_priority
 
-    raise_priority(cfg.stages.nice, logging.getLogger("atlas.bench"))
+    raise_priority(cfg.stages.nice, logging.getLogger("atlas.bench"), cfg.stages.realtime_priority)
     arrivals: list[tuple[int, int, int]] = []  # (receipt ns, source_seq, actuator seq)
     stamps: dict[int, int] = {}
     cueing_status: dict = {}

@@ -212,7 +212,7 @@ class Stage:
 
         signal.signal(signal.SIGINT, stop)
         signal.signal(signal.SIGTERM, stop)
-        raise_priority(self.cfg.stages.nice, self.log)
+        raise_priority(self.cfg.stages.nice, self.log, self.cfg.stages.realtime_priority)
         self.log.info("started (platform %s, pid %d)", self.pid, os.getpid())
         # What exists now lives for the whole run: keep the cyclic collector off it, and
         # let it run rarely (a full collection is a multi-millisecond pause at 1 kHz).
@@ -230,15 +230,25 @@ class Stage:
         return 0
 
 
-def raise_priority(nice: int, log: logging.Logger) -> None:
+def raise_priority(nice: int, log: logging.Logger, realtime: int = 0) -> None:
     """Run the control path ahead of batch work on the same machine (needs the right to;
-    without it the stage runs at normal priority and says so)."""
-    if nice >= 0:
-        return
-    try:
-        os.setpriority(os.PRIO_PROCESS, 0, nice)
-    except OSError as err:
-        log.info("could not raise priority to nice %d (%s): running at normal priority", nice, err.strerror)
+    without it the stage runs at normal priority and says so).
+
+    ``realtime`` > 0: SCHED_RR at that priority for every thread of the process (zenoh's
+    own included: Linux schedules threads one by one). The stages sleep between ticks, so
+    this only decides who runs first when a message arrives.
+    """
+    if nice < 0:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+        except OSError as err:
+            log.info("could not raise priority to nice %d (%s): running at normal priority", nice, err.strerror)
+    if realtime > 0 and hasattr(os, "sched_setscheduler"):
+        try:
+            for tid in os.listdir("/proc/self/task"):
+                os.sched_setscheduler(int(tid), os.SCHED_RR, os.sched_param(realtime))
+        except OSError as err:
+            log.info("could not get SCHED_RR priority %d (%s): normal scheduling", realtime, err.strerror)
 
 
 def sleep_until(deadline: float, stop: threading.Event) -> None:
