@@ -73,7 +73,6 @@ class CueingStage(Stage):
         self.stale_since_tau = 0.0
         self.stale_from = NEUTRAL.copy()
         self.last_stale_push = -np.inf
-        self.resume_preset = False
         self.latency_seq = -1
         self.limits = Limits(self.cfg)
         self.braking: PlatformState | None = None
@@ -96,20 +95,22 @@ class CueingStage(Stage):
 
     # -- restart: pick the platform up where the drives hold it ------------------------------
 
-    def preset_from_drives(self) -> None:
-        """Ask the kinematics stage where the platform is; start from there if it answers."""
+    def query_drives(self) -> dict | None:
+        """The state the kinematics stage holds (JSON of ``platform/state``), or None."""
         try:
             for reply in self.session.get(keys.key(self.pid, keys.PLATFORM_STATE), timeout=STATE_QUERY_TIMEOUT_S):
-                if reply.ok is None:
-                    continue
-                st = json.loads(reply.ok.payload.to_bytes())
-                if st.get("commands_seen", 0) > 0:
-                    self.engine.preset(st["q_WC"], st["p"], st["v"], st["a"], st["Omega"])
-                    self.resume_preset = True
-                    self.log.info("resuming from the platform state held by the drives: p=%s", st["p"])
-                return
-        except (zenoh.ZError, ValueError, KeyError) as err:
+                if reply.ok is not None:
+                    return json.loads(reply.ok.payload.to_bytes())
+        except (zenoh.ZError, ValueError) as err:
             self.error("state_query", str(err))
+        return None
+
+    def preset_from_drives(self) -> None:
+        """Start from where the drives hold the platform, if they have been driven."""
+        st = self.query_drives()
+        if st is not None and st.get("commands_seen", 0) > 0:
+            self.engine.preset(st["q_WC"], st["p"], st["v"], st["a"], st["Omega"])
+            self.log.info("resuming from the platform state held by the drives: p=%s", st["p"])
 
     # -- input -----------------------------------------------------------------------------
 
@@ -208,7 +209,15 @@ class CueingStage(Stage):
             self.limits = Limits(cfg)
 
     def on_estop(self, on: bool) -> None:
-        pass  # the next tick sees self.estop
+        """Released: resume from where the drives brought the platform to rest (their brake
+        and ours ran apart), not from our own braking state."""
+        if on:
+            return
+        st = self.query_drives()
+        if st is not None:
+            with self.lock:
+                self.braking = PlatformState(np.array(st["p"]), np.array(st["v"]), np.array(st["a"]),
+                                             np.array(st["q_WC"]), np.array(st["Omega"]))
 
     def brake_row(self) -> np.ndarray:
         """E-stop: bring the commanded motion to rest at the limits, from where it was."""

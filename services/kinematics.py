@@ -116,8 +116,10 @@ class KinematicsStage(Stage):
             if why is not None:
                 self.error("invalid_commands", why)
                 return
-            if self.estop:
-                return  # the watchdog loop brakes and holds while the e-stop is engaged
+            if self.estop or cmd.flags & F_ESTOP:
+                # the watchdog brakes and holds, from where the drives are, until both the
+                # e-stop and the cueing stage's own braking are over
+                return
             self.follow(cmd)
 
     def follow(self, cmd: MotionCommand) -> None:

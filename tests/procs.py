@@ -73,6 +73,7 @@ class Mesh:
         self.cwd = cwd
         self.procs: list[subprocess.Popen] = []
         self.sessions: list[zenoh.Session] = []
+        self.subs: list = []
         self.used = 0
         self.logs: list[Path] = []
 
@@ -99,7 +100,17 @@ class Mesh:
         self.sessions.append(s)
         return s
 
+    def watch(self, cfg: PlatformConfig, stages: set[str], timeout: float = 60) -> tuple[zenoh.Session, Collector]:
+        """Join the mesh, collect everything of the platform, wait until ``stages`` are alive."""
+        s = self.session(cfg)
+        col = Collector()
+        self.subs.append(s.declare_subscriber(keys.key(cfg.platform_id, "**"), col.on))
+        wait_for(lambda: stages <= alive_stages(s, cfg.platform_id), timeout, f"{sorted(stages)} alive")
+        return s, col
+
     def close(self) -> None:
+        for sub in self.subs:
+            sub.undeclare()
         for p in self.procs:
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)

@@ -19,7 +19,7 @@ from atlas_cueing.frames import G0, rotation_matrix
 from atlas_cueing.messages import F_ESTOP, Header, VehicleState
 from services.api import TOKEN_ENV
 from services.runner import free_ports
-from tests.procs import Collector, Mesh, alive_stages, make_config, wait_for
+from tests.procs import Mesh, make_config, wait_for
 
 TOKEN = "live-test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
@@ -79,11 +79,8 @@ def start_live(tmp_path, pid, n_extra: int = 1):
 
 def test_a_patch_reaches_the_running_cueing_stage_and_changes_its_output(tmp_path, pid):
     cfg, cfg_path, mesh, url = start_live(tmp_path, pid)
-    col = Collector()
     try:
-        s = mesh.session(cfg)
-        sub = s.declare_subscriber(keys.key(pid, "**"), col.on)  # noqa: F841
-        wait_for(lambda: {"api", "kinematics", "cueing"} <= alive_stages(s, pid), 60, "stages alive")
+        s, col = mesh.watch(cfg, {"api", "kinematics", "cueing"})
         wait_for(lambda: _up(url), 30, "the api to answer")
         veh = Vehicle(s, pid)
         veh.start()
@@ -112,11 +109,8 @@ def test_a_patch_reaches_the_running_cueing_stage_and_changes_its_output(tmp_pat
 
 def test_a_singular_geometry_changes_nothing_anywhere(tmp_path, pid):
     cfg, cfg_path, mesh, url = start_live(tmp_path, pid)
-    col = Collector()
     try:
-        s = mesh.session(cfg)
-        sub = s.declare_subscriber(keys.key(pid, "**"), col.on)  # noqa: F841
-        wait_for(lambda: {"api", "kinematics", "cueing"} <= alive_stages(s, pid), 60, "stages alive")
+        _s, col = mesh.watch(cfg, {"api", "kinematics", "cueing"})
         wait_for(lambda: "cueing" in col.status and "kinematics" in col.status, 10, "status")
         before = cfg_path.read_bytes()
         body = {"ring": {"beta_deg": [0, 120, 120], "r1x": 0.7, "r1z": -0.7, "rz": 0.1}}
@@ -132,11 +126,8 @@ def test_a_singular_geometry_changes_nothing_anywhere(tmp_path, pid):
 
 def test_estop_brings_everything_to_rest_and_release_resumes(tmp_path, pid):
     cfg, _cfg_path, mesh, url = start_live(tmp_path, pid)
-    col = Collector()
     try:
-        s = mesh.session(cfg)
-        sub = s.declare_subscriber(keys.key(pid, "**"), col.on)  # noqa: F841
-        wait_for(lambda: {"api", "kinematics", "cueing"} <= alive_stages(s, pid), 60, "stages alive")
+        s, col = mesh.watch(cfg, {"api", "kinematics", "cueing"})
         veh = Vehicle(s, pid)
         veh.start()
         k_act = keys.key(pid, keys.ACTUATOR_COMMAND)

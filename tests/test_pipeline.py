@@ -25,10 +25,6 @@ def pid() -> str:
     return f"t{random.getrandbits(32):08x}"
 
 
-def subscribe_all(session, platform_id: str, col: Collector) -> list:
-    return [session.declare_subscriber(keys.key(platform_id, "**"), col.on)]
-
-
 def write_maneuver(tmp_path: Path, name: str, duration: float) -> Path:
     rec = maneuver(name, duration_s=duration)
     p = tmp_path / f"{name}.csv"
@@ -49,13 +45,10 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
     cfg, cfg_path = make_config(tmp_path, pid, stages={"source_timeout_ms": 300.0, "stale_blend_s": 0.5})
     csv_path = write_maneuver(tmp_path, "coordinated_turn", 12.0)
     mesh = Mesh(4, cfg_path, tmp_path)
-    col = Collector()
     try:
-        s = mesh.session(cfg)
-        subs = subscribe_all(s, pid, col)  # noqa: F841
         mesh.serve("kinematics")
         mesh.serve("cueing")
-        wait_for(lambda: {"kinematics", "cueing"} <= alive_stages(s, pid), 60, "cueing and kinematics alive")
+        _s, col = mesh.watch(cfg, {"kinematics", "cueing"})
         time.sleep(1.0)
         mesh.serve("source", "--source-file", str(csv_path), "--duration", "6")
         k_motion = keys.key(pid, keys.MOTION_COMMAND)
@@ -104,13 +97,10 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
 def test_garbage_on_every_subscribed_key_is_counted_and_dropped(tmp_path, pid):
     cfg, cfg_path = make_config(tmp_path, pid)
     mesh = Mesh(3, cfg_path, tmp_path)
-    col = Collector()
     try:
-        s = mesh.session(cfg)
-        subs = subscribe_all(s, pid, col)  # noqa: F841
         mesh.serve("kinematics")
         mesh.serve("cueing")
-        wait_for(lambda: {"kinematics", "cueing"} <= alive_stages(s, pid), 60, "stages alive")
+        s, col = mesh.watch(cfg, {"kinematics", "cueing"})
         vpub = s.declare_publisher(keys.key(pid, keys.VEHICLE_STATE))
         mpub = s.declare_publisher(keys.key(pid, keys.MOTION_COMMAND))
         rng = np.random.default_rng(0)
@@ -201,10 +191,8 @@ def test_two_platforms_on_one_network_never_see_each_other(tmp_path):
 def test_jsbsim_source_flies_and_publishes(tmp_path, pid):
     cfg, cfg_path = make_config(tmp_path, pid)
     mesh = Mesh(2, cfg_path, tmp_path)
-    col = Collector()
     try:
-        s = mesh.session(cfg)
-        subs = subscribe_all(s, pid, col)  # noqa: F841
+        _s, col = mesh.watch(cfg, set())
         time.sleep(0.5)
         p = mesh.serve("source", "--fast", "--duration", "4")
         p.wait(timeout=60)
