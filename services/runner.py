@@ -124,7 +124,9 @@ class Supervisor:
             lat = s.get("latency_us") or {}
             drops = sum(v for k, v in s.get("counters", {}).items()
                         if k in ("decode_errors", "out_of_order", "foreign_platform", "invalid_commands"))
-            txt = f"{st} {mark} {s.get('rate_hz', 0):.0f} Hz"
+            txt = f"{st} {mark}" + (f" {s['rate_hz']:.0f} Hz" if st != "api" else f" :{s.get('port', '')}")
+            if s.get("estop"):
+                txt += " ESTOP"
             if lat:
                 txt += f" lat {lat['p50'] / 1000:.2f}/{lat['p99'] / 1000:.2f} ms"
             if drops or s.get("gaps"):
