@@ -256,7 +256,9 @@ def test_run_supervises_a_killed_cueing_stage_restarts_and_resumes_without_a_jum
     assert run.returncode == 0, err
     assert "stage cueing exited" in err and "restarting" in err
     assert "resuming from the platform state held by the drives" in err
-    assert "cueing up" in first + out or "cueing up" in out
+    import re
+
+    assert re.search(r"kinematics up \d+ Hz", out)  # the live status line: stages up, their rates
     rows = list(csv.DictReader((rec_dir / f"atlas_{pid}_actuator_command.csv").open()))
     assert rows[0]["t"] and float(rows[0]["t"]) > 1e9
     a = np.array([[float(r[k]) for k in ("x", "y", "z", "vx", "vy", "vz", "ax", "ay", "az", "w1", "w2", "w3")]
