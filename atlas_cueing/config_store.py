@@ -169,12 +169,3 @@ class ConfigStore:
             cfg = self.candidate(self.get_revision(n).model_dump(mode="json"))
             return self.accept(cfg, f"rollback to {n}", expected)
 
-
-def section_dump(cfg: PlatformConfig, section: str) -> Any:
-    return cfg.model_dump(mode="json")[section]
-
-
-def format_refusal(err: ChangeRefusedError) -> str:
-    if isinstance(err.detail, list):
-        return "; ".join(f"{d['field']}: {d['reason']}" for d in err.detail)
-    return str(err.detail)

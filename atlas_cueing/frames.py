@@ -45,11 +45,6 @@ def qmul(p, q) -> tuple[float, float, float, float]:
 
 
 @compiled
-def qconj(q) -> tuple[float, float, float, float]:
-    return (q[0], -q[1], -q[2], -q[3])
-
-
-@compiled
 def qrotate(q, v) -> tuple[float, float, float]:
     """v' = q v q^*  (rotates a vector expressed in B into A for q = q_AB)."""
     w, x, y, z = q[0], q[1], q[2], q[3]

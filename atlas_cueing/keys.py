@@ -13,7 +13,6 @@ ALIVE = "alive"
 CONFIG = "config"
 
 STAGES = ("source", "cueing", "kinematics", "api")
-SERVICE_STAGES = ("kinematics", "cueing", "source")
 
 #: zenoh encodings: the fixed binary layouts of atlas_cueing.messages, schema named
 ENCODING_SCHEMA = {
