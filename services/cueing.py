@@ -31,7 +31,6 @@ from atlas_cueing.frames import G0
 from atlas_cueing.messages import (
     F_ESTOP,
     F_STALE_SOURCE,
-    DecodeError,
     Header,
     MotionCommand,
     SequenceGate,
@@ -115,17 +114,9 @@ class CueingStage(Stage):
     # -- input -----------------------------------------------------------------------------
 
     def handle(self, rx_ns: int, payload: bytes) -> None:
-        try:
-            vs = VehicleState.decode(payload)
-        except DecodeError as err:
-            self.error("decode_errors", str(err))
-            return
-        if vs.header.platform_id != self.pid:
-            self.error("foreign_platform", f"vehicle state of platform {vs.header.platform_id!r}")
-            return
         streams = self.gate.new_streams
-        if not self.gate.admit(vs.header):
-            self.counters["out_of_order"] += 1
+        vs = self.receive(VehicleState.decode, payload, self.gate, "vehicle state")
+        if vs is None:
             return
         new_stream = self.gate.new_streams != streams and streams > 0
         if self.tau0 is None:

@@ -32,7 +32,6 @@ from atlas_cueing.messages import (
     F_HELD,
     F_WHEEL_LIMITED,
     ActuatorCommand,
-    DecodeError,
     Header,
     MotionCommand,
     SequenceGate,
@@ -100,16 +99,8 @@ class KinematicsStage(Stage):
         return None
 
     def on_command(self, sample: zenoh.Sample) -> None:
-        try:
-            cmd = MotionCommand.decode(sample.payload.to_bytes())
-        except DecodeError as err:
-            self.error("decode_errors", str(err))
-            return
-        if cmd.header.platform_id != self.pid:
-            self.error("foreign_platform", f"motion command of platform {cmd.header.platform_id!r}")
-            return
-        if not self.gate.admit(cmd.header):
-            self.counters["out_of_order"] += 1
+        cmd = self.receive(MotionCommand.decode, sample.payload.to_bytes(), self.gate, "motion command")
+        if cmd is None:
             return
         with self.lock:
             why = self.invalid(cmd)

@@ -18,6 +18,7 @@ import zenoh
 
 from atlas_cueing import keys
 from atlas_cueing.config import PlatformConfig
+from atlas_cueing.messages import DecodeError
 
 from .zsession import open_session
 
@@ -163,6 +164,21 @@ class Stage:
         if self.counters[kind] <= 5 or self.counters[kind] % 1000 == 0:
             self.log.warning("%s (x%d)", msg, self.counters[kind])
         self.errors.append(msg)
+
+    def receive(self, decode: Any, payload: bytes, gate: Any, what: str) -> Any:
+        """Decode a payload of our platform, in sequence; count and drop anything else."""
+        try:
+            msg = decode(payload)
+        except DecodeError as err:
+            self.error("decode_errors", str(err))
+            return None
+        if msg.header.platform_id != self.pid:
+            self.error("foreign_platform", f"{what} of platform {msg.header.platform_id!r}")
+            return None
+        if not gate.admit(msg.header):
+            self.counters["out_of_order"] += 1
+            return None
+        return msg
 
     def count_output(self) -> None:
         self._rate_count += 1
