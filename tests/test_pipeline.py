@@ -53,7 +53,10 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
         mesh.serve("source", "--source-file", str(csv_path), "--duration", "6")
         k_motion = keys.key(pid, keys.MOTION_COMMAND)
         wait_for(lambda: any(c.flags & F_STALE_SOURCE for c in col.get(k_motion)), 60, "the source to go stale")
-        time.sleep(3.0)  # washing out
+        # washing out: 12 s of stale commands bring any point of the turn within 0.1 m of home
+        # (3rd-order washout, slowest pole 0.2 rad/s); counted in commands, not wall time
+        wait_for(lambda: sum(1 for c in col.get(k_motion) if c.flags & F_STALE_SOURCE) > 12000, 90,
+                 "the wash-out")
         states = col.get(keys.key(pid, keys.VEHICLE_STATE))
         motion = col.get(k_motion)
         act = [a for a in col.get(keys.key(pid, keys.ACTUATOR_COMMAND)) if not a.flags & F_HELD]
