@@ -62,13 +62,6 @@ def bench_batch(cfg: PlatformConfig) -> float:
     return best
 
 
-def run_bench(cfg: PlatformConfig, pipeline: bool = True, duration_s: float = 30.0) -> dict:
-    result: dict = {"tick_us": bench_tick(cfg), "batch_ticks_per_s": bench_batch(cfg)}
-    if pipeline:
-        try:
-            from services.bench_pipeline import bench_pipeline
-        except ImportError:
-            result["pipeline"] = "not available in this installation"
-        else:
-            result.update(bench_pipeline(cfg, duration_s=duration_s))
-    return result
+def run_bench(cfg: PlatformConfig) -> dict:
+    """The in-process figures (the pipeline's come from the service shells)."""
+    return {"tick_us": bench_tick(cfg), "batch_ticks_per_s": bench_batch(cfg)}

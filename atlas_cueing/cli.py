@@ -1,37 +1,24 @@
 """The ``atlas-cueing`` command line: one console script, subcommands per job.
 
 Exit codes: 0 success, 2 bad input (invalid config, bad CSV, bad arguments): nothing is
-written then. Commands that need I/O services import them lazily from ``services``.
+written then. This module builds the commands of the pure core; the console script
+(``atlas_cueing_services.cli:main``) adds the service commands (run, serve, echo, router)
+by passing them to :func:`main` as ``extra``: the core never imports the services.
 """
 
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
 
-from .config import ConfigError, PlatformConfig, load_config
-from .jsonutil import dumps
+from .cli_common import UsageError, load_cli_config, normalise_negative_vectors, parse_vector, print_json
+from .config import ConfigError
 
-
-class UsageError(ValueError):
-    """Bad input named precisely; exit code 2."""
-
-
-def print_json(obj: object) -> None:
-    print(dumps(obj))
-
-
-def _config(path: str | None) -> PlatformConfig:
-    if path is None:
-        from .config import default_config
-
-        return default_config()
-    return load_config(path)
+_config = load_cli_config
 
 
 # ---------------------------------------------------------------------------------------
@@ -72,20 +59,10 @@ def cmd_kinematics_report(args: argparse.Namespace) -> int:
     return 0
 
 
-def _parse_vec3(text: str, name: str) -> np.ndarray:
-    try:
-        v = [float(x) for x in text.split(",")]
-    except ValueError:
-        raise UsageError(f"{name}: expected three numbers X,Y,Z, got {text!r}") from None
-    if len(v) != 3 or not all(math.isfinite(x) for x in v):
-        raise UsageError(f"{name}: expected three finite numbers X,Y,Z, got {text!r}")
-    return np.array(v)
-
-
 def cmd_kinematics_wheel_speeds(args: argparse.Namespace) -> int:
     from .kinematics import SingularGeometryError, geometry_from_config, paper_jacobian, wheel_speeds
 
-    omega = _parse_vec3(args.omega, "--omega")
+    omega = parse_vector(args.omega, "--omega", 3)
     geom = geometry_from_config(_config(args.config).geometry)
     try:
         ws = wheel_speeds(geom, omega).tolist()
@@ -123,7 +100,11 @@ def cmd_kinematics_sweep(args: argparse.Namespace) -> int:
 Handler = Callable[[argparse.Namespace], int]
 
 
-def build_parser() -> argparse.ArgumentParser:
+Extra = Callable[[argparse._SubParsersAction], None]
+
+
+def build_parser(extra: Extra | None = None) -> argparse.ArgumentParser:
+    """The core commands, plus whatever ``extra`` adds to the subcommands."""
     p = argparse.ArgumentParser(prog="atlas-cueing", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
 
@@ -147,19 +128,15 @@ def build_parser() -> argparse.ArgumentParser:
     from . import cli_cueing
 
     cli_cueing.add_commands(sub)
-    try:  # the service shells ship in the same distribution; their commands import I/O lazily
-        from services import cli as services_cli
-    except ImportError:  # pragma: no cover
-        pass
-    else:
-        services_cli.add_commands(sub)
+    if extra is not None:
+        extra(sub)
 
     return p
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+def main(argv: Sequence[str] | None = None, extra: Extra | None = None) -> int:
+    parser = build_parser(extra)
+    args = parser.parse_args(normalise_negative_vectors(sys.argv[1:] if argv is None else list(argv)))
     try:
         return int(args.func(args) or 0)
     except (ConfigError, UsageError) as err:

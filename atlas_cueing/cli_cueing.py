@@ -5,22 +5,19 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .cli_common import UsageError, load_cli_config
 from .jsonutil import dumps
 from .vehicle_io import InputError
 
 
 def _cfg(args: argparse.Namespace):
-    from .cli import _config
-
-    cfg = _config(args.config)
+    cfg = load_cli_config(args.config)
     if getattr(args, "mode", None):
         cfg = cfg.model_copy(update={"cueing": cfg.cueing.model_copy(update={"mode": args.mode})})
     return cfg
 
 
 def _usage(err: Exception) -> Exception:
-    from .cli import UsageError
-
     return UsageError(str(err))
 
 
@@ -57,8 +54,6 @@ def cmd_maneuver(args: argparse.Namespace) -> int:
     from .vehicle_io import write_vehicle_csv
 
     if args.name not in MANEUVERS:
-        from .cli import UsageError
-
         raise UsageError(f"unknown manoeuvre {args.name!r}; choose from {', '.join(MANEUVERS)}")
     rec = maneuver(args.name, rate_hz=args.rate, duration_s=args.duration)
     write_vehicle_csv(args.out, rec, euler_columns(rec))
@@ -70,7 +65,15 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from .bench import run_bench
 
     cfg = _cfg(args)
-    result = run_bench(cfg, pipeline=not args.no_pipeline, duration_s=args.duration)
+    result = run_bench(cfg)
+    # The end-to-end figures need the service shells: the console script that has them
+    # sets ``pipeline_bench`` on this command (the core never imports them).
+    if args.no_pipeline:
+        pass
+    elif args.pipeline_bench is None:
+        result["pipeline"] = "not available in this installation"
+    else:
+        result.update(args.pipeline_bench(cfg, duration_s=args.duration))
     if args.json:
         print(dumps(result))
     else:
@@ -108,4 +111,4 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--json", action="store_true")
     b.add_argument("--no-pipeline", action="store_true", help="skip the end-to-end Zenoh pipeline figures")
     b.add_argument("--duration", type=float, default=30.0, help="pipeline run length [s]")
-    b.set_defaults(func=cmd_bench, mode=None)
+    b.set_defaults(func=cmd_bench, mode=None, pipeline_bench=None)

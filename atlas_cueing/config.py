@@ -317,26 +317,6 @@ LIVE_SECTIONS = ("geometry", "gantry", "cueing", "conditioning", "perception", "
 SECTIONS = tuple(k for k in PlatformConfig.model_fields if k != "platform_id")
 
 
-def drivable_problems(cfg: PlatformConfig) -> list[tuple[str, str]]:
-    """What makes a valid config unfit to drive the machine: (field, reason) pairs.
-
-    A singular geometry is a valid *description* (``kinematics report`` analyses it), but
-    no stage may drive a platform with it; nor with a filter that discretises unstable.
-    """
-    from .kinematics import analyse, geometry_from_config
-    from .washout import design
-
-    out: list[tuple[str, str]] = []
-    an = analyse(geometry_from_config(cfg.geometry))
-    if an.singular:
-        out.append(("geometry", "architecture-singular: " + "; ".join(an.reasons)))
-    try:
-        design(cfg)
-    except ValueError as err:
-        out.append(("cueing", f"filter design failed: {err}"))
-    return out
-
-
 def load_config(path: str | Path) -> PlatformConfig:
     """Load and validate a platform config from a YAML file."""
     p = Path(path)

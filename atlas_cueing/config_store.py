@@ -23,36 +23,16 @@ from pathlib import Path
 from typing import Any
 
 import yaml
-from pydantic import ValidationError
 
 from .atomic import atomic_write_text
-from .config import SECTIONS, PlatformConfig, drivable_problems
+from .config import PlatformConfig
+from .config_change import ChangeRefusedError, merge_patch, validated, with_section
 
-
-class ChangeRefusedError(ValueError):
-    """A change that cannot be accepted. ``status`` is the HTTP code that says why."""
-
-    def __init__(self, status: int, detail: Any) -> None:
-        super().__init__(str(detail))
-        self.status = status
-        self.detail = detail
+__all__ = ["ChangeRefusedError", "ConfigStore", "Revision", "merge_patch", "to_yaml"]
 
 
 def to_yaml(cfg: PlatformConfig) -> str:
     return yaml.safe_dump(cfg.model_dump(mode="json"), sort_keys=False)
-
-
-def merge_patch(target: Any, patch: Any) -> Any:
-    """RFC 7396 JSON merge patch: objects merge recursively, null deletes, else replace."""
-    if not isinstance(patch, dict):
-        return patch
-    out = dict(target) if isinstance(target, dict) else {}
-    for k, v in patch.items():
-        if v is None:
-            out.pop(k, None)
-        else:
-            out[k] = merge_patch(out.get(k), v)
-    return out
 
 
 @dataclass(frozen=True)
@@ -117,17 +97,9 @@ class ConfigStore:
         if expected is not None and expected != self.revision:
             raise ChangeRefusedError(412, f"revision {expected} is stale: the current revision is {self.revision}")
 
-    def candidate(self, data: dict) -> PlatformConfig:
+    def candidate(self, data: Any) -> PlatformConfig:
         """Validate a whole config as if it were loaded, and for driving the machine."""
-        try:
-            cfg = PlatformConfig.model_validate(data)
-        except ValidationError as err:
-            raise ChangeRefusedError(422, [{"field": ".".join(str(x) for x in e["loc"]) or "(top level)",
-                                       "reason": e["msg"].removeprefix("Value error, ")}
-                                      for e in err.errors()]) from None
-        problems = drivable_problems(cfg)
-        if problems:
-            raise ChangeRefusedError(422, [{"field": f, "reason": r} for f, r in problems])
+        cfg = validated(data)
         if cfg.platform_id != self.current.platform_id:
             raise ChangeRefusedError(422, [{"field": "platform_id",
                                             "reason": "the platform id cannot change while running"}])
@@ -135,15 +107,8 @@ class ConfigStore:
 
     def propose(self, section: str, body: Any, patch: bool) -> PlatformConfig:
         """The config a PUT (patch=False) or PATCH of ``section`` would give; nothing changes."""
-        if section not in SECTIONS:
-            raise ChangeRefusedError(404, f"unknown section {section!r}; sections are: {', '.join(SECTIONS)}")
-        if not isinstance(body, dict):
-            why = f"expected an object, got {type(body).__name__}"
-            raise ChangeRefusedError(422, [{"field": section, "reason": why}])
         with self.lock:
-            data = self.current.model_dump(mode="json")
-            data[section] = merge_patch(data.get(section) or {}, body) if patch else body
-            return self.candidate(data)
+            return with_section(self.current, section, body, patch)
 
     def accept(self, cfg: PlatformConfig, change: str, expected: int | None = None) -> int:
         """Make ``cfg`` the current revision (file first, then history); returns its number."""

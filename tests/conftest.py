@@ -15,7 +15,7 @@ DEFAULT_CONFIG = ROOT / "configs" / "default.yaml"
 def run_cli(*args: str, cwd: Path | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
     """Run the installed console script as a user would."""
     exe = Path(sys.executable).with_name("atlas-cueing")
-    cmd = [str(exe), *args] if exe.exists() else [sys.executable, "-m", "atlas_cueing.cli", *args]
+    cmd = [str(exe), *args] if exe.exists() else [sys.executable, "-m", "atlas_cueing_services", *args]
     return subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, timeout=timeout,
                           env={**os.environ, "PYTHONUNBUFFERED": "1"})
 

@@ -18,8 +18,8 @@ import zenoh
 from atlas_cueing import keys
 from atlas_cueing.config import PlatformConfig, default_config
 from atlas_cueing.messages import DecodeError, decode_any
-from services.runner import connect_args, free_ports
-from services.zsession import open_session
+from atlas_cueing_services.runner import connect_args, free_ports
+from atlas_cueing_services.zsession import open_session
 
 
 def make_config(tmp_path: Path, platform_id: str, **sections) -> tuple[PlatformConfig, Path]:
@@ -86,7 +86,7 @@ class Mesh:
         ep = endpoint or self._next()
         log = self.cwd / f"{stage}-{len(self.procs)}.log"
         self.logs.append(log)
-        cmd = [sys.executable, "-m", "atlas_cueing.cli", "serve", stage, "--config", str(self.cfg_path),
+        cmd = [sys.executable, "-m", "atlas_cueing_services", "serve", stage, "--config", str(self.cfg_path),
                "--zenoh-listen", ep, *connect_args("--zenoh-connect", self.eps, ep), "--state-dir", str(self.cwd),
                *extra]
         p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log.open("w"), stderr=subprocess.STDOUT,

@@ -18,9 +18,9 @@ from atlas_cueing import keys
 from atlas_cueing.config import DEFAULT_CONFIG_PATH, load_config
 from atlas_cueing.config_store import ConfigStore
 from atlas_cueing.kinematics import geometry_from_config, report
-from services.api import TOKEN_ENV, Bus, create_app, resolve_token
-from services.runner import free_ports
-from services.zsession import open_session
+from atlas_cueing_services.api import TOKEN_ENV, Bus, create_app, resolve_token
+from atlas_cueing_services.runner import free_ports
+from atlas_cueing_services.zsession import open_session
 
 TOKEN = "test-token-0123456789abcdef"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}

@@ -17,8 +17,8 @@ from atlas_cueing import keys
 from atlas_cueing.config import load_config
 from atlas_cueing.frames import G0, rotation_matrix
 from atlas_cueing.messages import F_ESTOP, Header, VehicleState
-from services.api import TOKEN_ENV
-from services.runner import free_ports
+from atlas_cueing_services.api import TOKEN_ENV
+from atlas_cueing_services.runner import free_ports
 from tests.procs import Mesh, make_config, wait_for
 
 TOKEN = "live-test-token-0123456789"

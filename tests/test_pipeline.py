@@ -149,7 +149,7 @@ def test_two_platforms_on_one_network_never_see_each_other(tmp_path):
     import subprocess
     import sys
 
-    router = subprocess.Popen([sys.executable, "-m", "atlas_cueing.cli", "router", "--listen", router_port],
+    router = subprocess.Popen([sys.executable, "-m", "atlas_cueing_services", "router", "--listen", router_port],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     meshes = []
     col = Collector()
@@ -159,7 +159,7 @@ def test_two_platforms_on_one_network_never_see_each_other(tmp_path):
             m.eps = [router_port]
             m.serve("cueing", endpoint="tcp/127.0.0.1:0")
             meshes.append(m)
-        from services.zsession import open_session
+        from atlas_cueing_services.zsession import open_session
 
         s = open_session(cfgs[0][0].zenoh, listen=[], connect=[router_port])
         mesh_router.sessions.append(s)
@@ -224,9 +224,9 @@ def test_run_supervises_a_killed_cueing_stage_restarts_and_resumes_without_a_jum
     csv_path = write_maneuver(tmp_path, "coordinated_turn", 50.0)
     cfg, cfg_path = make_config(tmp_path, pid, source={"kind": "replay", "replay_file": str(csv_path)})
     rec_dir = tmp_path / "rec"
-    from services.runner import free_ports
+    from atlas_cueing_services.runner import free_ports
 
-    run = subprocess.Popen([sys.executable, "-m", "atlas_cueing.cli", "run", "--config", str(cfg_path),
+    run = subprocess.Popen([sys.executable, "-m", "atlas_cueing_services", "run", "--config", str(cfg_path),
                             "--duration", "60", "--record", str(rec_dir), "--state-dir", str(tmp_path / "state"),
                             "--api-port", str(free_ports(1)[0])],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -236,7 +236,7 @@ def test_run_supervises_a_killed_cueing_stage_restarts_and_resumes_without_a_jum
             first = run.stdout.readline()
             assert first, run.stderr.read()
         endpoint = first.split("zenoh ")[1].split(";")[0]
-        from services.zsession import open_session
+        from atlas_cueing_services.zsession import open_session
 
         status: dict = {}
         s = open_session(cfg.zenoh, listen=[], connect=[endpoint])

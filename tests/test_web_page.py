@@ -8,7 +8,7 @@ import subprocess
 
 import pytest
 
-from services.runner import free_ports
+from atlas_cueing_services.runner import free_ports
 from tests.procs import Mesh, make_config, wait_for
 from tests.test_api_live import _up
 

@@ -70,9 +70,9 @@ def bench_pipeline(cfg: PlatformConfig, duration_s: float = 30.0, rate_hz: float
     ports = free_ports(4)
     eps = [f"tcp/127.0.0.1:{p}" for p in ports]  # kinematics, cueing, pong, this process
     cmds = [
-        [sys.executable, "-m", "atlas_cueing.cli", "serve", "kinematics", "--config", str(cfg_path),
+        [sys.executable, "-m", "atlas_cueing_services", "serve", "kinematics", "--config", str(cfg_path),
          "--zenoh-listen", eps[0], *connect_args("--zenoh-connect", eps, eps[0])],
-        [sys.executable, "-m", "atlas_cueing.cli", "serve", "cueing", "--config", str(cfg_path),
+        [sys.executable, "-m", "atlas_cueing_services", "serve", "cueing", "--config", str(cfg_path),
          "--zenoh-listen", eps[1], *connect_args("--zenoh-connect", eps, eps[1])],
         [sys.executable, "-m", "services.bench_pipeline", "pong", "--config", str(cfg_path), "--listen", eps[2],
          *connect_args("--connect", eps, eps[2])],

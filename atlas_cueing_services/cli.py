@@ -17,9 +17,9 @@ def _setup_logging(stage: str) -> None:
 
 
 def _cfg(args: argparse.Namespace):
-    from atlas_cueing.cli import _config
+    from atlas_cueing.cli_common import load_cli_config
 
-    return _config(args.config)
+    return load_cli_config(args.config)
 
 
 def cmd_serve(args: argparse.Namespace) -> int:
@@ -51,7 +51,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
         from .runner import default_state_dir
 
         if not args.config:
-            from atlas_cueing.cli import UsageError
+            from atlas_cueing.cli_common import UsageError
 
             raise UsageError("serve api: needs --config FILE (the file it persists accepted revisions to)")
         stage = ApiStage(cfg, Path(args.config), Path(args.state_dir) if args.state_dir else default_state_dir(),
@@ -115,6 +115,11 @@ def _zenoh_args(p: argparse.ArgumentParser) -> None:
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
+    """The service commands, added to the core's parser; ``bench`` gains the pipeline."""
+    from .bench_pipeline import bench_pipeline
+
+    sub.choices["bench"].set_defaults(pipeline_bench=bench_pipeline)
+
     s = sub.add_parser("serve", help="run one stage: source, cueing or kinematics")
     s.add_argument("stage", choices=STAGES)
     s.add_argument("--config")
@@ -147,3 +152,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--timeout", type=float, default=None, help="give up after this many seconds of silence")
     _zenoh_args(e)
     e.set_defaults(func=cmd_echo)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """The ``atlas-cueing`` console script: the core's commands and the services'."""
+    from atlas_cueing.cli import main as core_main
+
+    return core_main(argv, extra=add_commands)

@@ -105,24 +105,17 @@ class Stage:
             self.error("config_refused", f"unreadable config message: {err}")
 
     def _take_section(self, msg: dict, at_start: bool) -> None:
-        from atlas_cueing.config import LIVE_SECTIONS, SECTIONS, PlatformConfig, drivable_problems
+        from atlas_cueing.config import LIVE_SECTIONS
+        from atlas_cueing.config_change import ChangeRefusedError, with_section
 
         section, value, revision = msg["section"], msg["value"], int(msg["revision"])
-        if section not in SECTIONS:
-            raise ValueError(f"unknown section {section!r}")
         with self.cfg_lock:
             if revision < self.config_revision:
                 return
-            data = self.cfg.model_dump(mode="json")
-            data[section] = value
             try:
-                cfg = PlatformConfig.model_validate(data)
-            except ValueError as err:
-                self.error("config_refused", f"revision {revision} {section}: {err}")
-                return
-            problems = drivable_problems(cfg)
-            if problems:
-                self.error("config_refused", f"revision {revision} {section}: {problems}")
+                cfg = with_section(self.cfg, section, value)
+            except ChangeRefusedError as err:
+                self.error("config_refused", f"revision {revision} {section}: {err.detail}")
                 return
             same = cfg.model_dump()[section] == self.cfg.model_dump()[section]
             if not at_start and section not in LIVE_SECTIONS:

@@ -85,7 +85,7 @@ class Supervisor:
         self.endpoint = eps[-1]
         self.children: dict[str, Child] = {}
         for i, st in enumerate(stages):
-            cmd = [sys.executable, "-m", "atlas_cueing.cli", "serve", st, "--config", str(self.config_path),
+            cmd = [sys.executable, "-m", "atlas_cueing_services", "serve", st, "--config", str(self.config_path),
                    "--zenoh-listen", eps[i], *connect_args("--zenoh-connect", eps, eps[i]),
                    "--state-dir", str(self.state_dir), *(extra_args or {}).get(st, [])]
             self.children[st] = Child(st, cmd)
