@@ -242,10 +242,15 @@ class StagesConfig(_Model):
 
 
 class DrivesConfig(_Model):
-    """Wheel drive limits checked by the kinematics stage."""
+    """Limits the drive side (the kinematics stage) enforces on every command, whatever
+    cueing sends: wheel speed and acceleration, and the sphere's angular velocity,
+    acceleration and jerk in W (its direction kept when scaled)."""
 
     max_wheel_speed_rad_s: float = Field(default=60.0, gt=0)
     max_wheel_accel_rad_s2: float = Field(default=200.0, gt=0)
+    max_sphere_rate_rad_s: float = Field(default=4.0, gt=0, description="|Omega| [rad/s]")
+    max_sphere_accel_rad_s2: float = Field(default=12.0, gt=0, description="|dOmega/dt| [rad/s^2]")
+    max_sphere_jerk_rad_s3: float = Field(default=300.0, gt=0, description="|d2Omega/dt2| [rad/s^3]")
 
 
 class ApiConfig(_Model):
