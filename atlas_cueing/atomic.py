@@ -11,8 +11,12 @@ from pathlib import Path
 from typing import IO, Any
 
 
-def atomic_write(path: Path, write: Callable[[IO[Any]], None], binary: bool = False) -> None:
-    """Call ``write(fh)`` on a temporary file, then put it in place of ``path``."""
+def atomic_write(path: Path, write: Callable[[IO[Any]], None], binary: bool = False, fsync: bool = True) -> None:
+    """Call ``write(fh)`` on a temporary file, then put it in place of ``path``.
+
+    ``fsync=False``: the rename alone (no torn file for a reader, nor after a killed
+    process; only a power cut may lose the latest write): for state written many times a
+    second."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -21,11 +25,14 @@ def atomic_write(path: Path, write: Callable[[IO[Any]], None], binary: bool = Fa
         with fh:
             write(fh)
             fh.flush()
-            os.fsync(fh.fileno())
+            if fsync:
+                os.fsync(fh.fileno())
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+    if not fsync:
+        return
     dfd = os.open(path.parent, os.O_RDONLY)
     try:
         os.fsync(dfd)
@@ -33,7 +40,7 @@ def atomic_write(path: Path, write: Callable[[IO[Any]], None], binary: bool = Fa
         os.close(dfd)
 
 
-def atomic_write_text(path: Path, text: str | Iterable[str]) -> None:
+def atomic_write_text(path: Path, text: str | Iterable[str], fsync: bool = True) -> None:
     """A string, or an iterable of strings written one after another (streamed)."""
 
     def write(fh: IO[str]) -> None:
@@ -43,4 +50,4 @@ def atomic_write_text(path: Path, text: str | Iterable[str]) -> None:
             for part in text:
                 fh.write(part)
 
-    atomic_write(path, write)
+    atomic_write(path, write, fsync=fsync)

@@ -152,6 +152,9 @@ class CueingConfig(_Model):
     #: Discretisation of every washout filter (python-control c2d method); Tustin is
     #: pre-warped at each filter's natural frequency.
     discretisation: Literal["tustin", "zoh", "foh"] = "tustin"
+    #: A live retune blends each changed filter's output from the old design to the new
+    #: over this time [s] (smoothstep; no step, no ringing).
+    retune_blend_s: float = Field(default=1.0, ge=0.05, le=10.0)
 
 
 class ConditioningConfig(_Model):
@@ -164,6 +167,12 @@ class ConditioningConfig(_Model):
     measurement_noise_rate: float = Field(default=1e-4, gt=0, description="[(rad/s)^2]")
     #: Longest prediction horizon before the input is held (a dropped sample is bridged).
     max_extrapolation_s: float = Field(default=0.1, gt=0)
+    #: Physically possible vehicle motion: a sample beyond these is refused and counted.
+    max_specific_force_m_s2: float = Field(default=200.0, gt=0, le=2000.0, description="|f_B| [m/s^2] (~20 g)")
+    max_body_rate_rad_s: float = Field(default=12.0, gt=0, le=100.0, description="|w_B| per axis [rad/s]")
+    #: ... and their rates of change between two samples
+    max_specific_force_rate_m_s3: float = Field(default=10000.0, gt=0, description="|df_B/dt| [m/s^3]")
+    max_body_accel_rad_s2: float = Field(default=500.0, gt=0, description="|dw_B/dt| [rad/s^2]")
 
 
 class RatesConfig(_Model):

@@ -16,7 +16,20 @@ from .conditioning import SEG_T, InputConditioner, condition_all, noise_vectors,
 from .config import PlatformConfig
 from .jit import compiled
 from .kinematics import geometry_from_config
-from .washout import ATTITUDE, C_WHEELS, N_STATE, P_MODE, WashoutDesign, design, preset_pose, retune, washout_tick
+from .washout import (
+    ATTITUDE,
+    C_WHEELS,
+    INIT_RUNNING,
+    N_STATE,
+    P_MODE,
+    S_BLEND,
+    S_INIT,
+    WashoutDesign,
+    design,
+    preset_pose,
+    retune,
+    washout_tick,
+)
 
 
 @dataclass
@@ -62,21 +75,41 @@ def _run(segs: np.ndarray, j: int, t0: float, k0: int, dt: float, st: np.ndarray
     return j
 
 
+@dataclass(frozen=True)
+class PreparedConfig:
+    """Everything a new config needs that takes time to build (filter design with
+    python-control, 150-450 ms; the geometry), made off the control path by
+    :meth:`CueingEngine.prepare` and swapped in by :meth:`CueingEngine.apply`."""
+
+    cfg: PlatformConfig
+    design: WashoutDesign
+    G: np.ndarray
+
+
 class CueingEngine:
-    """One platform's cueing: holds the filter and limiter state between ticks."""
+    """One platform's cueing: holds the filter and limiter state between ticks.
+
+    The filter bank has 2 N_FILTERS rows: the design in force, then (during the blend of a
+    live retune) the one before it (``washout.retune``).
+    """
 
     def __init__(self, cfg: PlatformConfig) -> None:
+        p = self.prepare(cfg)
         self.cfg = cfg
-        self.geometry = geometry_from_config(cfg.geometry)
-        self.G = np.ascontiguousarray(self.geometry.G)
-        self.design: WashoutDesign = design(cfg)
+        self.design: WashoutDesign = p.design
+        self.G = p.G
         self.dt = self.design.dt
-        self.n_out = C_WHEELS + self.geometry.n
+        self.n_out = C_WHEELS + self.G.shape[0]
+        self.pending: PreparedConfig | None = None
+        self.retunes = 0
         self.reset()
 
     def reset(self) -> None:
+        d = self.design
         self.st = np.zeros(N_STATE)
-        self.fz = np.zeros((self.design.fb.shape[0], self.design.fb.shape[1] - 1))
+        self.st[S_BLEND] = 1.0
+        self.fb, self.fa = np.vstack([d.fb, d.fb]), np.vstack([d.fa, d.fa])
+        self.fz = np.zeros((self.fb.shape[0], self.fb.shape[1] - 1))
         self.conditioner = InputConditioner(self.cfg.conditioning, self.dt)
         self._u = np.empty(10)
         self.out = np.zeros(self.n_out)
@@ -84,6 +117,16 @@ class CueingEngine:
     @property
     def has_input(self) -> bool:
         return self.conditioner.samples > 0
+
+    @property
+    def conditioned_input(self) -> np.ndarray:
+        """The input of the last tick: f_B (3) [m/s^2], w_B (3) [rad/s], q_NB (4); a copy."""
+        return self._u.copy()
+
+    @property
+    def blending(self) -> bool:
+        """A live retune is being blended in (``washout.retune``)."""
+        return bool(self.st[S_BLEND] < 1.0)
 
     def push(self, t: float, f_B: np.ndarray, w_B: np.ndarray, q_NB: np.ndarray | None = None) -> None:
         """A vehicle sample at vehicle time t [s]."""
@@ -93,8 +136,10 @@ class CueingEngine:
     def tick(self, tau: float) -> np.ndarray:
         """Motion command row for control time tau [s] (layout ``washout.COMMAND_FIELDS``
         then wheel speeds); the returned array is reused by the next tick."""
-        d = self.design
-        _tick(self.conditioner.segment, tau, self._u, self.st, d.fb, d.fa, self.fz, d.prm, self.G, self.out)
+        if self.pending is not None and not self.blending:
+            self._swap(self.pending)
+        _tick(self.conditioner.segment, tau, self._u, self.st, self.fb, self.fa, self.fz, self.design.prm, self.G,
+              self.out)
         return self.out
 
     def warm_up(self) -> None:
@@ -106,28 +151,58 @@ class CueingEngine:
         for k in range(3):
             scratch.push(k * 0.01, np.array([0.0, 0.0, -G0]), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
             scratch.tick(k * 0.01)
-        scratch.reconfigure(self.cfg)
-        scratch.preset(np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
+        changed = self.cfg.model_copy(deep=True)
+        changed.cueing.rotational.gain = [g * 0.5 for g in changed.cueing.rotational.gain]
+        scratch.reconfigure(changed)
         scratch.tick(0.03)
+        scratch.preset(np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
+        scratch.tick(0.04)
+
+    # -- live configuration: prepare off the control path, apply at a tick boundary ---------
+
+    @staticmethod
+    def prepare(cfg: PlatformConfig) -> PreparedConfig:
+        """The slow part of a config change (filter design, geometry); touches no engine
+        state, so a worker thread may run it while the control loop ticks."""
+        return PreparedConfig(cfg, design(cfg), np.ascontiguousarray(geometry_from_config(cfg.geometry).G))
+
+    def apply(self, p: PreparedConfig) -> None:
+        """Take a prepared config from the next tick on (microseconds: a swap of arrays).
+
+        Filters of a changed design blend in over ``cueing.retune_blend_s`` (see
+        ``washout.retune``); a config that arrives while one blends waits for it to end
+        (the newest wins). A change of mode starts the new mode from the present attitude
+        and gantry state. ``rates.control_hz`` changes only with a restart.
+        """
+        if p.cfg.rates.control_hz != self.cfg.rates.control_hz:
+            raise ValueError("rates.control_hz changes only with a restart")
+        self.pending = p
+        if not self.blending:
+            self._swap(p)
+
+    def _swap(self, p: PreparedConfig) -> None:
+        self.pending = None
+        self.retunes += 1
+        new = p.design
+        if new.prm[P_MODE] != self.design.prm[P_MODE]:
+            q, pos, v, a, Om = self.pose()
+            self.design = new
+            self.fb, self.fa = np.vstack([new.fb, new.fb]), np.vstack([new.fa, new.fa])
+            if self.st[S_INIT] == INIT_RUNNING:
+                preset_pose(self.st, q, pos, v, a, Om)
+        else:
+            self.fb, self.fa, self.fz = retune(self.fb, self.fa, self.fz, new, self.st, p.cfg.cueing.retune_blend_s)
+            self.design = new
+        if p.G.shape != self.G.shape:
+            self.n_out = C_WHEELS + p.G.shape[0]
+            self.out = np.zeros(self.n_out)
+        self.G = p.G
+        self.conditioner.retune(p.cfg.conditioning)
+        self.cfg = p.cfg
 
     def reconfigure(self, cfg: PlatformConfig) -> None:
-        """Take a new config live, without a jump: filters retuned bumplessly, pose and
-        gantry state kept (the workspace manager carries the gantry onto the new desired
-        motion within its limits), new geometry from the next tick. ``rates`` must not
-        change (a new control rate needs a restart)."""
-        if cfg.rates.control_hz != self.cfg.rates.control_hz:
-            raise ValueError("rates.control_hz changes only with a restart")
-        new = design(cfg)
-        self.fz = retune(self.design.fb, self.fz, new, self.st)
-        self.design = new
-        self.geometry = geometry_from_config(cfg.geometry)
-        G = np.ascontiguousarray(self.geometry.G)
-        if G.shape != self.G.shape:
-            self.n_out = C_WHEELS + self.geometry.n
-            self.out = np.zeros(self.n_out)
-        self.G = G
-        self.conditioner.retune(cfg.conditioning)
-        self.cfg = cfg
+        """:meth:`prepare` and :meth:`apply` in one call (offline use and tests)."""
+        self.apply(self.prepare(cfg))
 
     def preset(self, q_WC, p, v, a, Omega) -> None:
         """Pick the platform up where it is (after a restart): the next tick starts from
@@ -187,7 +262,7 @@ def replay_chunks(cfg: PlatformConfig, rec: VehicleRecording, chunk: int = CHUNK
     j = 0
     for k0 in range(0, n, chunk):
         view = buf[: min(chunk, n - k0)]
-        j = _run(segs, j, float(rec.t[0]), k0, eng.dt, eng.st, d.fb, d.fa, eng.fz, d.prm, eng.G, view)
+        j = _run(segs, j, float(rec.t[0]), k0, eng.dt, eng.st, eng.fb, eng.fa, eng.fz, d.prm, eng.G, view)
         yield view
 
 

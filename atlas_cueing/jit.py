@@ -29,8 +29,8 @@ def _cache_dir() -> str:
     cache on all sources makes any change recompile everything, once.
     """
     h = hashlib.sha256(numba.__version__.encode())
-    for f in sorted(Path(__file__).parent.glob("*.py")):
-        h.update(f.name.encode())
+    for f in sorted(Path(__file__).parent.rglob("*.py")):
+        h.update(str(f.relative_to(Path(__file__).parent)).encode())
         h.update(f.read_bytes())
     base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "atlas-cueing"
     d = base / f"numba-{h.hexdigest()[:16]}"

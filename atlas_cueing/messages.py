@@ -43,7 +43,9 @@ MAX_WHEELS = 64
 F_STALE_SOURCE = 1  # no vehicle state for source_timeout_ms: washing back to home
 F_ESTOP = 2  # emergency stop: braking to rest at the deceleration limits, holding
 F_WHEEL_LIMITED = 4  # sphere rate scaled down to keep every wheel within its limits
-F_HELD = 8  # an invalid motion command was refused: the last good command is held
+F_HELD = 8  # the drive side brakes to rest and holds: no valid motion command for
+#             stages.command_timeout_ms, or the e-stop is engaged
+F_LIMITED = 16  # the drive side limited the gantry command (beyond a limit, or tracking back)
 
 
 class DecodeError(ValueError):

@@ -58,6 +58,11 @@ S_FU = 20  # the last input of each filter slot (N_FILTERS values), for bumpless
 INIT_FRESH, INIT_RUNNING, INIT_PRESET = 0.0, 1.0, 2.0
 N_STATE = S_FU + 18
 
+# The blend of a live retune (appended to the state vector): progress s in [0, 1] (1: no
+# blend running) and its step per tick, dt / cueing.retune_blend_s.
+S_BLEND, S_BLEND_STEP = N_STATE, N_STATE + 1
+N_STATE = N_STATE + 2
+
 # Command row: p(3) v(3) a(3) q_WC(4) Omega(3) Omega_dot(3) wheels(n)
 C_P, C_V, C_A, C_Q, C_OM, C_OMD, C_WHEELS = 0, 3, 6, 9, 13, 16, 19
 COMMAND_FIELDS = ("x", "y", "z", "vx", "vy", "vz", "ax", "ay", "az", "qw", "qx", "qy", "qz",
@@ -83,6 +88,9 @@ def design(cfg: PlatformConfig) -> WashoutDesign:
     tr, ti, ro = c.translational, c.tilt, c.rotational
     fs: dict[str, flt.DiscreteFilter] = {}
     slots: list[tuple[int, flt.DiscreteFilter]] = []
+    # Each slot is gain x filter (the channel gains sit in the numerators), so that a change
+    # of gain is a change of design like any other, blended in by a live retune.
+    gains = np.ones(N_FILTERS)
     for i, ax in enumerate("xyz"):
         hp = flt.highpass3(tr.hp_wn_rad_s[i], tr.hp_zeta[i], tr.hp_break_rad_s[i])
         wn = tr.hp_wn_rad_s[i]
@@ -90,6 +98,7 @@ def design(cfg: PlatformConfig) -> WashoutDesign:
             f = flt.discretise(flt.integrate(hp, k), dt, m, wn)
             fs[f"translational_{name}_{ax}"] = f
             slots.append((slot + i, f))
+            gains[slot + i] = tr.gain[i]
         f = flt.discretise(flt.lowpass2(ti.lp_wn_rad_s, ti.lp_zeta), dt, m, ti.lp_wn_rad_s)
         fs[f"tilt_lp_{ax}"] = f
         slots.append((F_TILT + i, f))
@@ -102,12 +111,14 @@ def design(cfg: PlatformConfig) -> WashoutDesign:
         f = flt.discretise(flt.integrate(hp, 1), dt, m, wn)
         fs[f"rotational_angle_{ax}"] = f
         slots.append((F_ANG + i, f))
+        gains[F_RATE + i] = gains[F_ANG + i] = ro.gain[i]
     fb = np.zeros((N_FILTERS, flt.MAX_ORDER + 1))
     fa = np.zeros((N_FILTERS, flt.MAX_ORDER + 1))
     dc = np.zeros(N_FILTERS)
     for slot, f in slots:
         fb[slot], fa[slot] = f.padded()
-        dc[slot] = f.dc_gain
+        fb[slot] *= gains[slot]
+        dc[slot] = f.dc_gain * gains[slot]
 
     lim = cfg.gantry.limits
     wn_t = cfg.gantry.track_wn_rad_s
@@ -171,9 +182,20 @@ def _classical_tilt_target(fl: float, k: float, max_rad: float) -> float:
 
 @compiled
 def _step(fb: np.ndarray, fa: np.ndarray, fz: np.ndarray, st: np.ndarray, i: int, x: float) -> float:
-    """Filter slot i steps on input x (kept in st for a bumpless retune)."""
+    """Filter slot i steps on input x (kept in st for a retune).
+
+    During the blend of a live retune, row i + N_FILTERS of the bank still runs the design
+    in force before it, on the same input, and the output moves from that design's to the
+    new one's along a smoothstep in s (continuous, with a continuous slope):
+        y = y_new + w (y_old - y_new),  w = 1 - s^2 (3 - 2 s).
+    """
     st[S_FU + i] = x
-    return flt.tdf2_step(fb, fa, fz, i, x)
+    y = flt.tdf2_step(fb, fa, fz, i, x)
+    s = st[S_BLEND]
+    if s < 1.0:
+        y_old = flt.tdf2_step(fb, fa, fz, i + N_FILTERS, x)
+        y = y + (1.0 - s * s * (3.0 - 2.0 * s)) * (y_old - y)
+    return y
 
 
 @compiled
@@ -200,21 +222,22 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
             d = qrotate_inv(q, UP_C)
             wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
             for i in range(3):
-                _steady(fb, fa, fz, prm, F_RATE + i, prm[P_RGAIN + i] * (w[i] - wd * d[i]))
+                _steady(fb, fa, fz, prm, F_RATE + i, w[i] - wd * d[i])
         elif mode == CLASSICAL:
             # roll and pitch carried by the tilt state, heading by the yaw washout's output
             st[S_TILT] = math.atan2(2 * (q[0] * q[1] + q[2] * q[3]), 1 - 2 * (q[1] ** 2 + q[2] ** 2))
             st[S_TILT + 1] = math.asin(min(max(2 * (q[0] * q[2] - q[3] * q[1]), -1.0), 1.0))
             psi = math.atan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
             for i in range(3):
-                _steady(fb, fa, fz, prm, F_ANG + i, prm[P_RGAIN + i] * w[i])
+                _steady(fb, fa, fz, prm, F_ANG + i, w[i])
             fz[F_ANG + 2, 0] += psi
         fW = qrotate(q, f)
         for i in range(3):
-            u = prm[P_TGAIN + i] * (fW[i] + (G0 if i == 2 else 0.0))
+            u = fW[i] + (G0 if i == 2 else 0.0)
             for slot in (F_POS, F_VEL, F_ACC):
                 _steady(fb, fa, fz, prm, slot + i, u)
-        st[S_INIT] = 1.0
+        st[S_INIT] = INIT_RUNNING
+        st[S_BLEND] = 1.0
         return
     if mode == UNLIMITED:
         # The cockpit starts already tilted onto the sustained specific force.
@@ -225,12 +248,12 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
         wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
         for i in range(3):
             wp = w[i] - wd * d[i]
-            _steady(fb, fa, fz, prm, F_RATE + i, prm[P_RGAIN + i] * wp)
+            _steady(fb, fa, fz, prm, F_RATE + i, wp)
     elif mode == CLASSICAL:
         st[S_TILT] = -_classical_tilt_target(f[1], prm[P_TILT_GAIN], prm[P_TILT_MAX])
         st[S_TILT + 1] = _classical_tilt_target(f[0], prm[P_TILT_GAIN], prm[P_TILT_MAX])
         for i in range(3):
-            _steady(fb, fa, fz, prm, F_ANG + i, prm[P_RGAIN + i] * w[i])
+            _steady(fb, fa, fz, prm, F_ANG + i, w[i])
         q = _q_from_euler(st[S_TILT], st[S_TILT + 1], 0.0)
     else:
         q = (qv[0], qv[1], qv[2], qv[3])
@@ -238,29 +261,47 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
         st[S_Q + i] = q[i]
     fW = qrotate(q, f)
     for i in range(3):
-        u = prm[P_TGAIN + i] * (fW[i] + (G0 if i == 2 else 0.0))
+        u = fW[i] + (G0 if i == 2 else 0.0)
         for slot in (F_POS, F_VEL, F_ACC):
             _steady(fb, fa, fz, prm, slot + i, u)
     st[S_P:S_OM + 3] = 0.0
-    st[S_INIT] = 1.0
+    st[S_INIT] = INIT_RUNNING
+    st[S_BLEND] = 1.0
 
 
-def retune(old_fb: np.ndarray, old_fz: np.ndarray, new: WashoutDesign, st: np.ndarray) -> np.ndarray:
-    """Filter states for a new design that continue the old filters' outputs (bumpless).
+def retune(fb: np.ndarray, fa: np.ndarray, fz: np.ndarray, new: WashoutDesign, st: np.ndarray,
+           blend_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The filter bank (2 N_FILTERS rows: the new design, then the one in force) for a live
+    retune to ``new``, and the blend started in ``st``.
 
-    Each new filter starts in its steady state for its last input x, shifted so that its
-    next output for that input equals what the old filter's would have been,
-    b0_old x + z0_old. Outputs stay continuous; the new dynamics take over from there.
-    The pose, gantry and tilt states in ``st`` carry over as they are.
+    A slot whose design did not change keeps its state exactly (a retune to the same
+    config changes nothing, bit for bit). A changed slot starts in its steady state for
+    its last input; its old design keeps running beside it, and the output blends from
+    the old design's to the new one's over ``blend_s`` [s] (see ``_step``), so nothing
+    steps and nothing carries state across designs that would not fit it. (Shifting a
+    new filter's state so its next output matches the old one's, as a bumpless transfer
+    of one sample, is ill-conditioned at 1 kHz: the internal states of a high-pass near
+    z = 1 differ by the output over (1 - pole) ~ 1 / (wn dt), and the filter then rings
+    for seconds with hundreds of times the signal.)
+
+    Call only when no blend runs (``st[S_BLEND] >= 1``); the engine queues a retune that
+    arrives during one.
     """
-    fz = np.zeros_like(old_fz)
-    for i in range(N_FILTERS):
-        x = float(st[S_FU + i])
-        flt.tdf2_steady(new.fb, new.fa, fz, i, x, new.prm[P_DC + i] * x)
-        y_old = old_fb[i, 0] * x + old_fz[i, 0]
-        y_new = new.fb[i, 0] * x + fz[i, 0]
-        fz[i, 0] += y_old - y_new
-    return fz
+    n = N_FILTERS
+    nb, na, nz = np.vstack([new.fb, fb[:n]]), np.vstack([new.fa, fa[:n]]), np.zeros_like(fz)
+    changed = False
+    for i in range(n):
+        nz[n + i] = fz[i]
+        if np.array_equal(new.fb[i], fb[i]) and np.array_equal(new.fa[i], fa[i]):
+            nz[i] = fz[i]
+        else:
+            x = float(st[S_FU + i])
+            flt.tdf2_steady(nb, na, nz, i, x, new.prm[P_DC + i] * x)
+            changed = True
+    if changed:
+        st[S_BLEND] = 0.0
+        st[S_BLEND_STEP] = new.dt / blend_s
+    return nb, na, nz
 
 
 def preset_pose(st: np.ndarray, q_WC, p, v, a, Omega) -> None:
@@ -303,11 +344,11 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
         # w_B = (w_B . d) d  [about the vertical: followed]  +  w_perp  [tilting: high-passed]
         wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
         wc0 = wd * d[0] - k_tilt * rv[0] + _step(
-            fb, fa, fz, st, F_RATE, prm[P_RGAIN] * (w[0] - wd * d[0]))
+            fb, fa, fz, st, F_RATE, w[0] - wd * d[0])
         wc1 = wd * d[1] - k_tilt * rv[1] + _step(
-            fb, fa, fz, st, F_RATE + 1, prm[P_RGAIN + 1] * (w[1] - wd * d[1]))
+            fb, fa, fz, st, F_RATE + 1, w[1] - wd * d[1])
         wc2 = wd * d[2] - k_tilt * rv[2] + _step(
-            fb, fa, fz, st, F_RATE + 2, prm[P_RGAIN + 2] * (w[2] - wd * d[2]))
+            fb, fa, fz, st, F_RATE + 2, w[2] - wd * d[2])
         # q_WC <- q_WC exp(w_c dt): body-frame rotation over the tick
         q_new = qnormalize(qmul(q, qexp((wc0 * dt, wc1 * dt, wc2 * dt))))
     elif mode == CLASSICAL:
@@ -316,9 +357,9 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
         step = prm[P_TILT_RATE] * dt
         st[S_TILT] += min(max(ph_t - st[S_TILT], -step), step)
         st[S_TILT + 1] += min(max(th_t - st[S_TILT + 1], -step), step)
-        a0 = _step(fb, fa, fz, st, F_ANG, prm[P_RGAIN] * w[0])
-        a1 = _step(fb, fa, fz, st, F_ANG + 1, prm[P_RGAIN + 1] * w[1])
-        a2 = _step(fb, fa, fz, st, F_ANG + 2, prm[P_RGAIN + 2] * w[2])
+        a0 = _step(fb, fa, fz, st, F_ANG, w[0])
+        a1 = _step(fb, fa, fz, st, F_ANG + 1, w[1])
+        a2 = _step(fb, fa, fz, st, F_ANG + 2, w[2])
         q_new = _q_from_euler(st[S_TILT] + a0, st[S_TILT + 1] + a1, a2)
     else:
         q_new = (qv[0], qv[1], qv[2], qv[3])
@@ -334,10 +375,10 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
         st[S_Q + i] = q_new[i]
         out[C_Q + i] = q_new[i]
 
-    # Translational channel: a_W = K_t (q_WC f_B q_WC^* + g_W) -> high-pass -> workspace
+    # Translational channel: K_t high-pass (q_WC f_B q_WC^* + g_W) -> workspace
     fW = qrotate(q_new, f)
     for i in range(3):
-        u = prm[P_TGAIN + i] * (fW[i] + (G0 if i == 2 else 0.0))
+        u = fW[i] + (G0 if i == 2 else 0.0)
         p_d = _step(fb, fa, fz, st, F_POS + i, u)
         v_d = _step(fb, fa, fz, st, F_VEL + i, u)
         a_d = _step(fb, fa, fz, st, F_ACC + i, u)
@@ -349,6 +390,9 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
         st[S_P + i], st[S_V + i], st[S_A + i] = p, v, a
         st[S_CLAMPS] += clamped
         out[C_P + i], out[C_V + i], out[C_A + i] = p, v, a
+
+    if st[S_BLEND] < 1.0:
+        st[S_BLEND] = min(1.0, st[S_BLEND] + st[S_BLEND_STEP])
 
     # Exact inverse kinematics: omega_k = G_k . Omega
     for k in range(G.shape[0]):

@@ -23,9 +23,14 @@ class ApiStage(Stage):
         self.cfg = self.store.current
         self.config_revision = self.store.revision
         self.api_token = resolve_token(self.cfg, state_dir)
-        self.bus = Bus(self.session, self.pid, self.store, state_dir)
-        self.app = create_app(self.store, self.bus, self.api_token)
+        self.state_dir = state_dir
         self.port = self.cfg.api.port if port is None else port
+
+    def open(self) -> None:
+        super().open()
+        assert self.session is not None
+        self.bus = Bus(self.session, self.pid, self.store, self.state_dir)
+        self.app = create_app(self.store, self.bus, self.api_token)
         self.server = uvicorn.Server(uvicorn.Config(self.app, host=self.cfg.api.host, port=self.port,
                                                     log_level="warning", access_log=False))
 

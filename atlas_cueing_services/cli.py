@@ -45,7 +45,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     elif args.stage == "kinematics":
         from .kinematics import KinematicsStage
 
-        stage = KinematicsStage(cfg, **kw)
+        stage = KinematicsStage(cfg, state_dir=Path(args.state_dir) if args.state_dir else None, **kw)
     else:
         from .api_stage import ApiStage
         from .runner import default_state_dir

@@ -1,18 +1,14 @@
-"""The kinematics stage: motion commands in, actuator commands out.
+"""The kinematics stage (the drive side): a thin adapter around
+``atlas_cueing.runtime.DriveController``.
 
-For each motion command, as it arrives (no extra tick of delay):
-
-* gantry axes: the command passes the drive-side check (``workspace.follow_axis``): a
-  reachable command passes through exactly, anything else is tracked within the limits;
-* sphere: wheel speeds omega = G Omega from this stage's own geometry (exact no-slip
-  inverse kinematics); Omega is limited, its direction kept, so that no wheel exceeds its
-  acceleration or speed limit.
-
-The stage brings the platform to rest at its limits and holds it (``safety.Limits.brake``,
-published at the control rate) when no valid command has come for ``stages.command_timeout_ms``
-(the cueing stage died, or sends garbage) and while the e-stop is engaged; the state it
-holds is served on ``atlas/<id>/platform/state``, so a restarted or released cueing stage
-resumes from it without a jump.
+Motion commands go to the controller as they arrive (on zenoh's thread: no extra tick of
+delay) and the actuator command it returns is published; a loop wakes when the
+controller's watchdog wants to (braking and holding at the control rate when commands
+stop or under e-stop). The state the drives hold is served on
+``atlas/<id>/platform/state`` (a restarted or released cueing stage resumes from it) and
+kept in ``<state-dir>/drive-state.json`` (a restarted kinematics stage resumes from it:
+position and attitude where the drives were, at rest, as a drive's own watchdog leaves
+them).
 """
 
 from __future__ import annotations
@@ -21,47 +17,51 @@ import json
 import random
 import threading
 import time
+from pathlib import Path
 
-import numpy as np
 import zenoh
 
 from atlas_cueing import keys
+from atlas_cueing.atomic import atomic_write_text
 from atlas_cueing.config import PlatformConfig
-from atlas_cueing.messages import (
-    F_ESTOP,
-    F_HELD,
-    F_WHEEL_LIMITED,
-    ActuatorCommand,
-    Header,
-    MotionCommand,
-    SequenceGate,
-)
-from atlas_cueing.safety import Limits, PlatformState, integrate_attitude
+from atlas_cueing.messages import ActuatorCommand
+from atlas_cueing.runtime import DriveController
+from atlas_cueing.runtime.drive_controller import DriveState
 
 from .stage import Stage, sleep_until
 from .zsession import binary_publisher
+
+#: How often the drive state is written for a restart [s] (rename, no fsync: a killed
+#: process loses nothing the kernel has; a power cut restarts the machine from home).
+STATE_FILE_PERIOD_S = 0.05
+
+
+def load_drive_state(path: Path) -> DriveState | None:
+    """The drives' last position and attitude, at rest; None without a usable file."""
+    try:
+        d = json.loads(path.read_text())
+        s = DriveState.from_dict(d)
+    except (OSError, ValueError, TypeError, AttributeError):
+        return None
+    return DriveState(p=s.p, q=s.q)
 
 
 class KinematicsStage(Stage):
     name = "kinematics"
 
-    def __init__(self, *args, **kw) -> None:
+    def __init__(self, *args, state_dir: Path | None = None, **kw) -> None:
         super().__init__(*args, **kw)
+        self.state_file = Path(state_dir) / "drive-state.json" if state_dir else None
+        restored = load_drive_state(self.state_file) if self.state_file else None
+        self.ctrl = DriveController(self.cfg, random.getrandbits(32), restored)
+        if restored is not None:
+            self.log.info("resuming from the drive state kept in %s: p=%s", self.state_file, restored.p.tolist())
         self.lock = threading.Lock()
-        self.limits = Limits(self.cfg)
-        self.dt = self.limits.dt
-        scratch = PlatformState.home()  # compile the braking path now, not in an emergency
-        self.limits.follow(scratch, np.zeros(3), np.zeros(3), np.zeros(3))
-        self.limits.brake(scratch)
-        self.state = PlatformState.home()
-        self.t_s = 0.0
-        self.last_cmd = time.monotonic()
-        self.commands_seen = 0
-        self.holding = False
-        self.gate = SequenceGate()
-        self.stream_id = random.getrandbits(32)
-        self.seq = 0
-        self.latency_seq = -1
+        self._next_state_write = 0.0
+
+    def open(self) -> None:
+        super().open()
+        assert self.session is not None
         self.pub = binary_publisher(self.session, self.pid, keys.ACTUATOR_COMMAND)
         self.sub = self.session.declare_subscriber(keys.key(self.pid, keys.MOTION_COMMAND), self.on_command)
         self.queryable = self.session.declare_queryable(keys.key(self.pid, keys.PLATFORM_STATE), self.on_query)
@@ -70,104 +70,59 @@ class KinematicsStage(Stage):
 
     def on_config(self, cfg: PlatformConfig) -> None:
         with self.lock:
-            self.limits = Limits(cfg)
+            self.ctrl.apply(cfg)
 
     def on_estop(self, on: bool) -> None:
-        if on:
-            with self.lock:
-                self.counters["estops"] += 1
+        with self.lock:
+            self.ctrl.on_estop(on)
 
     def on_query(self, query: zenoh.Query) -> None:
         with self.lock:
-            body = json.dumps({"t_s": self.t_s, **self.state.as_dict(), "holding": self.holding,
-                               "estop": self.estop, "commands_seen": self.commands_seen})
+            body = json.dumps(self.ctrl.state())
         query.reply(keys.key(self.pid, keys.PLATFORM_STATE), body, encoding=zenoh.Encoding.APPLICATION_JSON)
 
     # -- commands --------------------------------------------------------------------------
 
-    def invalid(self, cmd: MotionCommand) -> str | None:
-        """Why a motion command must not reach the drives, or None."""
-        lim = self.limits
-        if len(cmd.wheels) != lim.G.shape[0]:
-            return f"{len(cmd.wheels)} wheel speeds for a {lim.G.shape[0]}-wheel platform"
-        for name, x, bound in (("position", cmd.p, lim.P), ("velocity", cmd.v, lim.V),
-                               ("acceleration", cmd.a, lim.A)):
-            if any(abs(x[i]) > bound[i] * (1 + 1e-9) for i in range(3)):
-                return f"gantry {name} {[round(v, 4) for v in x]} beyond the limits {bound.tolist()}"
-        if abs(sum(c * c for c in cmd.q_WC) - 1.0) > 1e-6:
-            return "attitude quaternion not of unit norm"
-        return None
-
     def on_command(self, sample: zenoh.Sample) -> None:
-        cmd = self.receive(MotionCommand.decode, sample.payload.to_bytes(), self.gate, "motion command")
-        if cmd is None:
-            return
+        payload = sample.payload.to_bytes()
         with self.lock:
-            why = self.invalid(cmd)
-            if why is not None:
-                self.error("invalid_commands", why)
-                return
-            if self.estop or cmd.flags & F_ESTOP:
-                # the watchdog brakes and holds, from where the drives are, until both the
-                # e-stop and the cueing stage's own braking are over
-                return
-            self.follow(cmd)
+            out = self.ctrl.on_payload(payload, time.monotonic(), time.time_ns())
+            if out is not None:
+                self._send(out)
 
-    def follow(self, cmd: MotionCommand) -> None:
-        s, lim = self.state, self.limits
-        lim.follow(s, cmd.p, cmd.v, cmd.a)
-        Om_prev = s.Omega
-        s.Omega, limited = lim.limit_sphere_rate(Om_prev, np.asarray(cmd.Omega))
-        # the commanded attitude, unless the sphere rate had to be limited: then our own
-        s.q = integrate_attitude(s.q, s.Omega, self.dt) if limited else np.asarray(cmd.q_WC)
-        self.t_s = cmd.t_s
-        self.last_cmd = time.monotonic()
-        self.commands_seen += 1
-        self.holding = False
-        self.publish(Om_prev, cmd.flags | (F_WHEEL_LIMITED if limited else 0), cmd.source_seq, cmd.source_stamp_ns)
-        if cmd.source_seq != self.latency_seq:
-            self.latency_seq = cmd.source_seq
-            self.latency.add((time.time_ns() - cmd.source_stamp_ns) / 1000.0)
-
-    def publish(self, Om_prev: np.ndarray, flags: int, src_seq: int, src_stamp: int) -> None:
-        s, G = self.state, self.limits.G
-        h = Header(self.pid, self.stream_id, self.seq, time.time_ns())
-        msg = ActuatorCommand(h, src_seq, src_stamp, self.t_s, tuple(s.p), tuple(s.v), tuple(s.a), flags,
-                              tuple(G @ s.Omega), tuple(G @ ((s.Omega - Om_prev) / self.dt)))
-        self.pub.put(msg.encode())
-        self.seq += 1
+    def _send(self, cmd: ActuatorCommand) -> None:
+        self.pub.put(cmd.encode())
         self.count_output()
 
-    def brake_tick(self) -> None:
-        """No commands, or e-stop: decelerate gantry and sphere to rest, hold there."""
+    def _keep_state(self, now: float) -> None:
+        if self.state_file is None or now < self._next_state_write:
+            return
+        self._next_state_write = now + STATE_FILE_PERIOD_S
         with self.lock:
-            if not self.holding:
-                self.holding = True
-                self.counters["holds"] += 1
-                why = "e-stop" if self.estop else \
-                    f"no valid motion command for {self.cfg.stages.command_timeout_ms:.0f} ms"
-                self.log.warning("%s: braking to rest and holding", why)
-            Om_prev = self.state.Omega.copy()
-            self.limits.brake(self.state)
-            self.t_s += self.dt
-            self.publish(Om_prev, F_HELD | (F_ESTOP if self.estop else 0), 0, 0)
+            text = json.dumps(self.ctrl.state())
+        try:
+            atomic_write_text(self.state_file, text, fsync=False)
+        except OSError as err:
+            self.error("state_file", str(err))
 
     def extra_status(self) -> dict:
-        return {"holding": self.holding, "commands_seen": self.commands_seen, "gaps": self.gate.gaps,
-                "at_rest": self.state.at_rest()}
+        with self.lock:
+            st = self.ctrl.status()
+            for x in self.ctrl.latency_us:
+                self.latency.add(x)
+            self.ctrl.latency_us.clear()
+            self.log_events(self.ctrl.events)
+        st["counters"] = {**self.counters, **st["counters"]}
+        return st
 
     def run(self) -> None:
-        """The watchdog: looks in every 5 ms while commands flow; while they do not (or
-        while the e-stop is engaged) it brakes and holds at the control rate."""
-        deadline = time.monotonic()
         while not self.stop_event.is_set():
-            now = time.monotonic()
-            if self.estop or now - self.last_cmd > self.cfg.stages.command_timeout_ms * 1e-3:
-                self.brake_tick()
-                deadline += self.dt
-            else:
-                deadline = max(deadline + self.dt, now + 0.005 - self.dt)
-            if now - deadline > 0.05:
-                deadline = now
+            with self.lock:
+                now = time.monotonic()
+                out = self.ctrl.watchdog(now, time.time_ns())
+                if out is not None:
+                    self._send(out)
+                wake = self.ctrl.next_wake(now)
+            self._keep_state(now)
             self.maybe_publish_status(now)
-            sleep_until(deadline, self.stop_event)
+            sleep_until(min(wake, now + 0.05), self.stop_event)

@@ -22,11 +22,15 @@ class SourceStage(Stage):
 
     def __init__(self, *args, state_dir: Path | None = None, **kw) -> None:
         super().__init__(*args, **kw)
-        self.pub = binary_publisher(self.session, self.pid, keys.VEHICLE_STATE)
         self.stream_id = random.getrandbits(32)
         self.seq = 0
         self.state_dir = state_dir or Path(tempfile.mkdtemp(prefix="atlas-jsbsim-"))
         self.vehicle: JSBSimVehicle | None = None
+
+    def open(self) -> None:
+        super().open()
+        assert self.session is not None
+        self.pub = binary_publisher(self.session, self.pid, keys.VEHICLE_STATE)
 
     def samples(self) -> Iterator[Sample]:
         sc = self.cfg.source

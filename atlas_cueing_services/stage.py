@@ -18,7 +18,6 @@ import zenoh
 
 from atlas_cueing import keys
 from atlas_cueing.config import PlatformConfig
-from atlas_cueing.messages import DecodeError
 
 from .zsession import open_session
 
@@ -48,13 +47,13 @@ class Stage:
 
     def __init__(self, cfg: PlatformConfig, listen: list[str] | None = None, connect: list[str] | None = None,
                  config_revision: int = 0) -> None:
+        """Bookkeeping only: no session, no socket, no thread until :meth:`open`."""
         self.cfg = cfg
         self.pid = cfg.platform_id
         self.log = logging.getLogger(f"atlas.{self.name}")
-        self.session = open_session(cfg.zenoh, listen, connect)
+        self.listen, self.connect = listen, connect
+        self.session: zenoh.Session | None = None
         self.token: zenoh.LivelinessToken | None = None  # declared in serve(): alive means ready
-        self.status_pub = self.session.declare_publisher(keys.status(self.pid, self.name),
-                                                         encoding=zenoh.Encoding.APPLICATION_JSON)
         self.stop_event = threading.Event()
         self.counters: collections.Counter[str] = collections.Counter()
         self.errors: collections.deque[str] = collections.deque(maxlen=10)
@@ -70,6 +69,14 @@ class Stage:
         self.pending_restart: list[str] = []
         self.cfg_lock = threading.RLock()
         self.applying_live = False  # becomes True once the stage runs: later configs apply live
+
+    def open(self) -> None:
+        """The I/O: the session, the status publisher, and (but for the api itself) the
+        config and e-stop subscriptions and the current config from the api stage.
+        Subclasses declare their own subscriptions after calling this."""
+        self.session = open_session(self.cfg.zenoh, self.listen, self.connect)
+        self.status_pub = self.session.declare_publisher(keys.status(self.pid, self.name),
+                                                         encoding=zenoh.Encoding.APPLICATION_JSON)
         if self.follows_api:
             self.config_sub = self.session.declare_subscriber(keys.config(self.pid, "*"), self._on_config_sample)
             self.safety_sub = self.session.declare_subscriber(keys.key(self.pid, keys.ESTOP),
@@ -158,20 +165,11 @@ class Stage:
             self.log.warning("%s (x%d)", msg, self.counters[kind])
         self.errors.append(msg)
 
-    def receive(self, decode: Any, payload: bytes, gate: Any, what: str) -> Any:
-        """Decode a payload of our platform, in sequence; count and drop anything else."""
-        try:
-            msg = decode(payload)
-        except DecodeError as err:
-            self.error("decode_errors", str(err))
-            return None
-        if msg.header.platform_id != self.pid:
-            self.error("foreign_platform", f"{what} of platform {msg.header.platform_id!r}")
-            return None
-        if not gate.admit(msg.header):
-            self.counters["out_of_order"] += 1
-            return None
-        return msg
+    def log_events(self, events: list[str]) -> None:
+        """Log what a controller asked to (it keeps them bounded), then forget them."""
+        for e in events:
+            self.log.warning("%s", e)
+        events.clear()
 
     def count_output(self) -> None:
         self._rate_count += 1
@@ -208,12 +206,18 @@ class Stage:
         try:
             if self.token is not None:
                 self.token.undeclare()
-            self.session.close()
+            if self.session is not None:
+                self.session.close()
         except zenoh.ZError:  # pragma: no cover
             pass
 
     def serve(self) -> int:
-        """Run until SIGINT/SIGTERM; always close the session."""
+        """Open, run until SIGINT/SIGTERM; always close the session."""
+        try:
+            self.open()
+        except BaseException:
+            self.close()
+            raise
 
         def stop(signum: int, _frame: object) -> None:
             self.log.info("signal %d: stopping", signum)
@@ -230,6 +234,7 @@ class Stage:
         gc.set_threshold(50_000, 50, 100)
         with self.cfg_lock:
             self.applying_live = True
+        assert self.session is not None
         self.token = self.session.liveliness().declare_token(keys.alive(self.pid, self.name))
         try:
             self.run()

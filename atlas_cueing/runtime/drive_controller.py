@@ -1,0 +1,362 @@
+"""The drive side's decisions: the last line between cueing and the machine.
+
+:class:`DriveController` turns motion commands into actuator commands and enforces the
+limits of ``gantry.limits`` and ``drives`` on every one of them, whatever arrives:
+
+* gantry, per axis of W: position, velocity, acceleration and jerk, with the braking
+  curve inside the stroke (``workspace.follow_axis``): a command that is reachable within
+  the limits passes through exactly, anything else is tracked within them;
+* sphere, as a vector in W: angular velocity |Omega|, acceleration |Omega_dot| and jerk,
+  and every wheel's speed and acceleration (omega = G Omega), the direction of a change
+  kept (wheels are never limited one by one, which would make them fight);
+* a limit made tighter while moving is reached by braking within the jerk limit, never by
+  a step: the limit in force moves from the old value to the new one as the motion allows
+  (position: as the axis comes inside; velocity at half the deceleration limit;
+  acceleration at half the jerk limit).
+
+It takes commands from one producer at a time (``StreamFollower``), brakes to rest and
+holds when no valid command came for ``stages.command_timeout_ms`` or while the e-stop
+is engaged, and flags what it limited. Time comes in as ``now`` [s] (monotonic), the
+header stamp as ``wall_ns``; there is no clock, thread or socket here.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..config import PlatformConfig
+from ..frames import qexp, qmul, qnormalize
+from ..kinematics import geometry_from_config
+from ..messages import (
+    F_ESTOP,
+    F_HELD,
+    F_LIMITED,
+    F_WHEEL_LIMITED,
+    ActuatorCommand,
+    DecodeError,
+    Header,
+    MotionCommand,
+)
+from ..workspace import follow_axis
+from .streams import StreamFollower
+
+#: Commands a second the drive side admits from its producer, as a multiple of the control
+#: rate (a flood beyond it is refused and counted).
+FLOOD_FACTOR = 1.5
+
+
+@dataclass
+class DriveState:
+    """Where the drives are: gantry p [m], v [m/s], a [m/s^2] in W; q_WC (scalar first);
+    sphere Omega [rad/s] and Omega_dot [rad/s^2] in W."""
+
+    p: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    v: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    a: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    q: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
+    Omega: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    Omega_dot: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def at_rest(self, tol: float = 1e-9) -> bool:
+        return bool(max(np.abs(self.v).max(), np.abs(self.a).max(), np.abs(self.Omega).max(),
+                        np.abs(self.Omega_dot).max()) < tol)
+
+    def as_dict(self) -> dict:
+        return {"p": self.p.tolist(), "v": self.v.tolist(), "a": self.a.tolist(), "q_WC": self.q.tolist(),
+                "Omega": self.Omega.tolist(), "Omega_dot": self.Omega_dot.tolist()}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> DriveState:
+        """From :meth:`as_dict`; every value checked finite and of the right shape."""
+        def vec(name: str, n: int, default: list[float]) -> np.ndarray:
+            x = np.asarray(d.get(name, default), dtype=float)
+            if x.shape != (n,) or not np.all(np.isfinite(x)):
+                raise ValueError(f"drive state {name}: expected {n} finite numbers")
+            return x
+
+        q = vec("q_WC", 4, [1.0, 0.0, 0.0, 0.0])
+        nq = float(np.linalg.norm(q))
+        if abs(nq - 1.0) > 1e-3:
+            raise ValueError("drive state q_WC: not a unit quaternion")
+        return cls(vec("p", 3, [0.0] * 3), vec("v", 3, [0.0] * 3), vec("a", 3, [0.0] * 3), q / nq,
+                   vec("Omega", 3, [0.0] * 3), vec("Omega_dot", 3, [0.0] * 3))
+
+
+class DriveLimits:
+    """The limits of one config as arrays; ``G`` the exact inverse kinematics."""
+
+    def __init__(self, cfg: PlatformConfig) -> None:
+        lim, d = cfg.gantry.limits, cfg.drives
+        self.P, self.V = np.array(lim.position_m, float), np.array(lim.velocity_m_s, float)
+        self.A, self.J = np.array(lim.acceleration_m_s2, float), np.array(lim.jerk_m_s3, float)
+        wn = cfg.gantry.track_wn_rad_s
+        self.kp, self.kv = wn * wn, 2.0 * wn
+        self.dt = 1.0 / cfg.rates.control_hz
+        self.G = np.ascontiguousarray(geometry_from_config(cfg.geometry).G)
+        self.wheel_speed, self.wheel_accel = d.max_wheel_speed_rad_s, d.max_wheel_accel_rad_s2
+        self.sphere_rate, self.sphere_accel = d.max_sphere_rate_rad_s, d.max_sphere_accel_rad_s2
+        self.sphere_jerk = d.max_sphere_jerk_rad_s3
+
+
+def _clip_norm(x: np.ndarray, bound: float) -> tuple[np.ndarray, bool]:
+    n = float(np.linalg.norm(x))
+    if n > bound:
+        return x * (bound / n), True
+    return x, False
+
+
+def integrate_attitude(q: np.ndarray, Omega_W: np.ndarray, dt: float) -> np.ndarray:
+    """q_WC after turning at Omega (in W) for dt: q <- exp(Omega dt) q."""
+    return np.array(qnormalize(qmul(qexp(tuple(Omega_W * dt)), tuple(q))))
+
+
+class DriveController:
+    """Motion commands in, actuator commands out, within the limits (module doc)."""
+
+    def __init__(self, cfg: PlatformConfig, stream_id: int, state: DriveState | None = None) -> None:
+        self.cfg = cfg
+        self.pid = cfg.platform_id
+        self.lim = DriveLimits(cfg)
+        self.dt = self.lim.dt
+        self.stream_id = stream_id
+        self.seq = 0
+        self.s = state or DriveState()
+        # limits in force: the config's, or on the way to them after a tighter config
+        self.P_eff, self.V_eff, self.A_eff = self.lim.P.copy(), self.lim.V.copy(), self.lim.A.copy()
+        self.Vs_eff, self.As_eff = self.lim.sphere_rate, self.lim.sphere_accel
+        self._ease_into_limits()
+        self.follower = StreamFollower(takeover_s=cfg.stages.command_timeout_ms * 1e-3,
+                                       rate_hz=FLOOD_FACTOR * cfg.rates.control_hz, burst=50.0)
+        self.t_s = 0.0
+        self.last_cmd: float | None = None  # when the last valid command was followed
+        self.commands_seen = 0
+        self.holding = False
+        self.hold_since: float | None = None
+        self.hold_event = False  # this hold braked from motion, or is an e-stop (logged)
+        self.estop = False
+        self.counters: collections.Counter[str] = collections.Counter()
+        self.events: list[str] = []  # what the adapter should log, once each (drained by it)
+        self.latency_us: list[float] = []  # e2e of the first command from each vehicle state
+        self._latency_seq = -1
+        self._next_hold = 0.0
+
+    # -- configuration and e-stop ------------------------------------------------------------
+
+    def apply(self, cfg: PlatformConfig) -> None:
+        """New limits from the next command on; a tighter one is reached by braking."""
+        if cfg.rates.control_hz != self.cfg.rates.control_hz:
+            raise ValueError("rates.control_hz changes only with a restart")
+        self.cfg, self.lim = cfg, DriveLimits(cfg)
+        self.follower.takeover_s = cfg.stages.command_timeout_ms * 1e-3
+        self._ease_into_limits()
+
+    def on_estop(self, on: bool) -> None:
+        if on and not self.estop:
+            self.counters["estops"] += 1
+        self.estop = on
+
+    # -- the limits in force ------------------------------------------------------------------
+
+    def _ease_into_limits(self) -> None:
+        """Move the limits in force towards the config's as far as the motion allows."""
+        s, lim, dt = self.s, self.lim, self.dt
+        # position: never inside where the axis is (it comes in by tracking a command
+        # clipped to the new stroke); velocity and acceleration: ramped down
+        self.P_eff = np.maximum(lim.P, np.minimum(self.P_eff, np.abs(s.p) + 1e-9))
+        self.V_eff = np.maximum(lim.V, np.minimum(self.V_eff - 0.5 * lim.A * dt, np.maximum(np.abs(s.v), lim.V)))
+        self.A_eff = np.maximum(lim.A, np.minimum(self.A_eff - 0.5 * lim.J * dt, np.maximum(np.abs(s.a), lim.A)))
+        om, al = float(np.linalg.norm(s.Omega)), float(np.linalg.norm(s.Omega_dot))
+        self.Vs_eff = max(lim.sphere_rate, min(self.Vs_eff - 0.5 * lim.sphere_accel * dt, max(om, lim.sphere_rate)))
+        self.As_eff = max(lim.sphere_accel, min(self.As_eff - 0.5 * lim.sphere_jerk * dt, max(al, lim.sphere_accel)))
+
+    # -- one drive tick -----------------------------------------------------------------------
+
+    def _gantry(self, p_c, v_c, a_c) -> bool:
+        """One tick towards a commanded (p, v, a) in W, within the limits in force."""
+        s, lim = self.s, self.lim
+        limited = False
+        for i in range(3):
+            pc = min(max(p_c[i], -lim.P[i]), lim.P[i])
+            p, v, a, clamped = follow_axis(s.p[i], s.v[i], s.a[i], pc, v_c[i], a_c[i], self.P_eff[i], self.V_eff[i],
+                                           self.A_eff[i], lim.J[i], lim.kp, lim.kv, self.dt)
+            if clamped:
+                self.counters["position_clamps"] += 1
+            if abs(a - a_c[i]) > 1e-9 * max(1.0, abs(a_c[i])) or pc != p_c[i]:
+                limited = True
+            s.p[i], s.v[i], s.a[i] = p, v, a
+        return limited
+
+    def _sphere(self, Om_c: np.ndarray, Omd_c: np.ndarray) -> bool:
+        """One tick of the sphere towards a commanded Omega (with its Omega_dot), in W.
+
+        alpha_ref = Omd_c + e / dt, e = Om_c - (Omega + Omd_c dt) the error left after the
+        command's own acceleration, its closing part no faster than sqrt(J |e|) (no
+        overshoot at half the jerk limit); then jerk, acceleration and wheel-acceleration
+        limits on the change, and a speed bound approached on a braking curve.
+        """
+        s, lim, dt = self.s, self.lim, self.dt
+        G = lim.G
+        limited = False
+        e = Om_c - (s.Omega + Omd_c * dt)
+        en = float(np.linalg.norm(e))
+        corr = e / dt
+        close = math.sqrt(lim.sphere_jerk * en)
+        if en / dt > close:
+            corr = corr * (close / (en / dt))
+            limited = True
+        alpha = Omd_c + corr
+        # speed: the bound along the present direction of motion (the sphere's own, and the
+        # speed at which the first wheel saturates), approached on a braking curve
+        om = float(np.linalg.norm(s.Omega))
+        if om > 1e-12:
+            r = s.Omega / om
+            v_dir = min(self.Vs_eff, lim.wheel_speed / max(float(np.abs(G @ r).max()), 1e-12))
+            margin = v_dir - om
+            a_out = float(alpha @ r)
+            a_max = min(math.sqrt(lim.sphere_jerk * margin) if margin > 0 else -math.sqrt(-lim.sphere_jerk * margin),
+                        margin / dt)
+            if a_out > a_max:
+                alpha = alpha + (a_max - a_out) * r
+                limited = True
+        # jerk on the change of acceleration, then the acceleration limits
+        d_alpha, lj = _clip_norm(alpha - s.Omega_dot, lim.sphere_jerk * dt)
+        alpha = s.Omega_dot + d_alpha
+        alpha, la = _clip_norm(alpha, self.As_eff)
+        wa = float(np.abs(G @ alpha).max())
+        if wa > lim.wheel_accel:
+            alpha = alpha * (lim.wheel_accel / wa)
+            la = True
+        Om = s.Omega + alpha * dt
+        # last resort (should never act: the braking curve above keeps inside)
+        ws = float(np.abs(G @ Om).max())
+        scale = min(1.0, self.Vs_eff / max(float(np.linalg.norm(Om)), 1e-300), lim.wheel_speed / max(ws, 1e-300))
+        if scale < 1.0:
+            Om = Om * scale
+            alpha = (Om - s.Omega) / dt
+            self.counters["sphere_speed_clamps"] += 1
+            limited = True
+        s.Omega_dot, s.Omega = alpha, Om
+        s.q = integrate_attitude(s.q, Om, dt)
+        return limited or lj or la or bool(np.abs(alpha - Omd_c).max() > 1e-9 * max(1.0, np.abs(Omd_c).max()))
+
+    def _actuator(self, flags: int, src_seq: int, src_stamp: int, wall_ns: int) -> ActuatorCommand:
+        s, G = self.s, self.lim.G
+        h = Header(self.pid, self.stream_id, self.seq, wall_ns)
+        self.seq += 1
+        return ActuatorCommand(h, src_seq, src_stamp, self.t_s, tuple(s.p.tolist()), tuple(s.v.tolist()),
+                               tuple(s.a.tolist()), flags, tuple((G @ s.Omega).tolist()),
+                               tuple((G @ s.Omega_dot).tolist()))
+
+    # -- inputs --------------------------------------------------------------------------------
+
+    def invalid(self, cmd: MotionCommand) -> str | None:
+        """Why a motion command cannot be followed at all, or None (limits are not a reason:
+        a command beyond them is followed within them)."""
+        if cmd.header.platform_id != self.pid:
+            return f"motion command of platform {cmd.header.platform_id!r}"
+        if len(cmd.wheels) != self.lim.G.shape[0]:
+            return f"{len(cmd.wheels)} wheel speeds for a {self.lim.G.shape[0]}-wheel platform"
+        if abs(sum(c * c for c in cmd.q_WC) - 1.0) > 1e-6:
+            return "attitude quaternion not of unit norm"
+        return None
+
+    def on_payload(self, payload: bytes, now: float, wall_ns: int) -> ActuatorCommand | None:
+        """A raw motion command off the wire (see :meth:`on_command`)."""
+        try:
+            cmd = MotionCommand.decode(payload)
+        except DecodeError as err:
+            self.counters["decode_errors"] += 1
+            self.events.append(f"decode_errors: {err}")
+            return None
+        return self.on_command(cmd, now, wall_ns)
+
+    def on_command(self, cmd: MotionCommand, now: float, wall_ns: int) -> ActuatorCommand | None:
+        """Follow one motion command; the actuator command to send, or None (refused, or
+        braking: the watchdog sends then)."""
+        why = self.invalid(cmd)
+        if why is not None:
+            self.counters["invalid_commands"] += 1
+            self.events.append(f"invalid_commands: {why}")
+            return None
+        if not self.follower.admit(cmd.header, now):
+            return None
+        if self.estop or cmd.flags & F_ESTOP:
+            # the watchdog brakes and holds from where the drives are, until both the
+            # e-stop and cueing's own braking are over
+            return None
+        self._ease_into_limits()
+        lim_g = self._gantry(cmd.p, cmd.v, cmd.a)
+        lim_s = self._sphere(np.asarray(cmd.Omega, float), np.asarray(cmd.Omega_dot, float))
+        self.t_s = cmd.t_s
+        if self.holding and self.hold_event:
+            self.events.append(f"commands back after braking and holding for "
+                               f"{(now - (self.hold_since or now)) * 1e3:.0f} ms")
+        self.holding, self.hold_since, self.hold_event = False, None, False
+        self.last_cmd = now
+        self.commands_seen += 1
+        flags = cmd.flags & ~F_HELD
+        if lim_s:
+            flags |= F_WHEEL_LIMITED
+            self.counters["sphere_limited"] += 1
+        if lim_g:
+            flags |= F_LIMITED
+            self.counters["gantry_limited"] += 1
+        if cmd.source_seq != self._latency_seq:
+            self._latency_seq = cmd.source_seq
+            self.latency_us.append((wall_ns - cmd.source_stamp_ns) / 1000.0)
+        self._next_hold = now + self.dt
+        return self._actuator(flags, cmd.source_seq, cmd.source_stamp_ns, wall_ns)
+
+    # -- the watchdog --------------------------------------------------------------------------
+
+    def must_hold(self, now: float) -> bool:
+        """Brake and hold now: the e-stop, or no valid command for the timeout."""
+        if self.estop:
+            return True
+        timeout = self.cfg.stages.command_timeout_ms * 1e-3
+        return self.last_cmd is None or now - self.last_cmd > timeout
+
+    def next_wake(self, now: float) -> float:
+        """When :meth:`watchdog` wants to run next [s]."""
+        if self.must_hold(now):
+            return max(self._next_hold, now)
+        return (self.last_cmd or now) + self.cfg.stages.command_timeout_ms * 1e-3 + 1e-4
+
+    def watchdog(self, now: float, wall_ns: int) -> ActuatorCommand | None:
+        """While commands flow: nothing. Otherwise one tick of braking to rest (gantry and
+        sphere at their limits) and holding there, flagged HELD, at the control rate."""
+        if not self.must_hold(now) or now < self._next_hold:
+            return None
+        self._next_hold = max(self._next_hold + self.dt, now - 0.05)
+        moving = not self.s.at_rest()
+        if not self.holding:
+            self.holding, self.hold_since = True, now
+            if moving or self.estop:  # at rest with nothing commanded yet: nothing brakes
+                self.hold_event = True
+                self.counters["holds"] += 1
+                why = "e-stop" if self.estop else \
+                    f"no valid motion command for {self.cfg.stages.command_timeout_ms:.0f} ms"
+                self.events.append(f"{why}: braking to rest and holding")
+        self._ease_into_limits()
+        self._gantry(self.s.p.copy(), np.zeros(3), np.zeros(3))
+        self._sphere(np.zeros(3), np.zeros(3))
+        for x in (self.s.v, self.s.a, self.s.Omega, self.s.Omega_dot):
+            x[np.abs(x) < 1e-12] = 0.0
+        self.t_s += self.dt
+        return self._actuator(F_HELD | (F_ESTOP if self.estop else 0), 0, 0, wall_ns)
+
+    # -- what the drives hold --------------------------------------------------------------------
+
+    def state(self) -> dict:
+        """The platform state the drives hold (for a restarted or released cueing stage)."""
+        return {"t_s": self.t_s, **self.s.as_dict(), "holding": self.holding, "estop": self.estop,
+                "commands_seen": self.commands_seen}
+
+    def status(self) -> dict:
+        return {"holding": self.holding, "commands_seen": self.commands_seen, "gaps": self.follower.gaps,
+                "at_rest": self.s.at_rest(), "stream": self.follower.stream_id,
+                "counters": {**self.counters, **self.follower.counters}}

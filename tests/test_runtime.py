@@ -1,0 +1,350 @@
+"""The stage controllers with a fake clock: no process, no socket, no sleep.
+
+Time is an argument (``now`` [s]); each test drives the controllers tick by tick and
+judges what the drives would receive: the actuator commands.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from atlas_cueing.config import default_config
+from atlas_cueing.frames import G0
+from atlas_cueing.maneuvers import maneuver
+from atlas_cueing.messages import (
+    F_ESTOP,
+    F_HELD,
+    F_STALE_SOURCE,
+    ActuatorCommand,
+    Header,
+    MotionCommand,
+    VehicleState,
+)
+from atlas_cueing.runtime import CueingController, DriveController, StreamFollower
+
+DT = 1e-3
+PID = "atlas1"
+SRC, CUE, DRV = 0x5005, 0xC0E, 0xD21
+
+
+def vs(seq, t, f=(0.0, 0.0, -G0), w=(0.0, 0.0, 0.0), q=(1.0, 0.0, 0.0, 0.0), stream=SRC):
+    return VehicleState(Header(PID, stream, seq, 0), t, tuple(f), tuple(w), tuple(q))
+
+
+class Rig:
+    """Source samples -> CueingController -> DriveController, on one fake clock; keeps
+    every actuator command the drives were sent."""
+
+    def __init__(self, cfg=None):
+        self.cfg = cfg or default_config()
+        self.cue = CueingController(self.cfg, CUE)
+        self.drv = DriveController(self.cfg, DRV)
+        self.now = 0.0
+        self.out: list[ActuatorCommand] = []
+        self.motion: list[MotionCommand] = []
+        self.seq = 0  # the source's
+        self.t_base = 0.0  # vehicle time at the start of the next playback
+        self.cue.start(0.0)
+
+    def _forward(self, cmd):
+        if cmd is None:
+            return
+        self.motion.append(cmd)
+        a = self.drv.on_command(MotionCommand.decode(cmd.encode()), self.now, 0)
+        if a is not None:
+            self.out.append(a)
+
+    def step(self, sample=None, cueing_alive=True):
+        """One millisecond: maybe a sample, the cueing timer, the drives' watchdog."""
+        if sample is not None and cueing_alive:
+            self.cue.on_vehicle_state(sample, self.now)
+            if self.cue.early_tick_due(self.now):
+                self._forward(self.cue.tick(self.now, 0))
+        if cueing_alive:
+            self._forward(self.cue.on_timer(self.now, 0))
+        a = self.drv.watchdog(self.now, 0)
+        if a is not None:
+            self.out.append(a)
+        self.now += DT
+
+    def fly(self, rec, t_end=None, cueing_alive=lambda now: True):
+        """Play a recording in real time from its start, continuing the source's sequence
+        numbers and clock from where the last playback left them."""
+        j = 0
+        t_end = rec.t[-1] if t_end is None else t_end
+        start = self.now
+        while self.now - start < t_end:
+            s = None
+            while j < len(rec) and rec.t[j] <= self.now - start + 1e-12:
+                s = vs(self.seq, self.t_base + rec.t[j], rec.f_B[j], rec.w_B[j], rec.q_NB[j])
+                self.seq += 1
+                j += 1
+            self.step(s, cueing_alive(self.now))
+        self.t_base += t_end
+
+    def actuators(self):
+        return np.array([[*a.axis_pos, *a.axis_vel, *a.axis_acc, *a.wheel_speed, *a.wheel_accel, a.flags]
+                         for a in self.out])
+
+
+def check_within_limits(cfg, rows, dt=DT):
+    """Every actuator command within the config's limits: gantry p, v, a and jerk per axis,
+    wheel speed and acceleration; all finite."""
+    lim, d = cfg.gantry.limits, cfg.drives
+    assert np.isfinite(rows).all()
+    p, v, a = rows[:, 0:3], rows[:, 3:6], rows[:, 6:9]
+    n = (rows.shape[1] - 10) // 2
+    w, wa = rows[:, 9:9 + n], rows[:, 9 + n:9 + 2 * n]
+    eps = 1 + 1e-6
+    assert np.all(np.abs(p) <= np.array(lim.position_m) * eps)
+    assert np.all(np.abs(v) <= np.array(lim.velocity_m_s) * eps + 1e-9)
+    assert np.all(np.abs(a) <= np.array(lim.acceleration_m_s2) * eps + 1e-9)
+    assert np.all(np.abs(np.diff(a, axis=0)) <= np.array(lim.jerk_m_s3) * dt * eps + 1e-9)
+    assert np.all(np.abs(w) <= d.max_wheel_speed_rad_s * eps)
+    assert np.all(np.abs(wa) <= d.max_wheel_accel_rad_s2 * eps)
+
+
+# -- the drive side's watchdog --------------------------------------------------------------
+
+
+def test_drives_at_rest_hold_quietly_before_any_command():
+    r = Rig()
+    for _ in range(200):
+        r.step(cueing_alive=False)
+    assert r.out and all(a.flags & F_HELD for a in r.out)
+    assert r.drv.counters["holds"] == 0 and not any("braking" in e for e in r.drv.events)
+
+
+def test_commands_that_stop_mid_turn_brake_to_rest_within_the_limits_then_resume():
+    r = Rig()
+    rec = maneuver("coordinated_turn", duration_s=30.0)
+    r.fly(rec, t_end=8.0)
+    n_flying = len(r.out)
+    assert not any(a.flags & F_HELD for a in r.out[200:])
+    # cueing dies for 3 s: the drives brake and hold, one event, at the control rate
+    r.fly(rec, t_end=3.0, cueing_alive=lambda now: False)
+    held = r.out[n_flying:]
+    assert len(held) >= 2900 and all(a.flags & F_HELD for a in held[60:])
+    assert r.drv.counters["holds"] == 1
+    assert sum("braking" in e for e in r.drv.events) == 1
+    assert r.drv.s.at_rest(1e-6)
+    check_within_limits(r.cfg, r.actuators())
+
+
+def test_estop_brakes_at_once_and_release_resumes_from_rest():
+    r = Rig()
+    rec = maneuver("aileron_roll", duration_s=20.0)
+    r.fly(rec, t_end=3.0)
+    k = len(r.out)
+    r.drv.on_estop(True)
+    r.cue.on_estop(True)
+    r.fly(rec, t_end=2.0)
+    during = r.out[k:]
+    assert during[0].flags & F_ESTOP and all(a.flags & F_ESTOP for a in during)
+    assert r.drv.s.at_rest(1e-6)
+    r.drv.on_estop(False)
+    r.cue.on_estop(False, r.drv.state())
+    k = len(r.out)
+    r.fly(rec, t_end=2.0)
+    after = r.out[k:]
+    assert not any(a.flags & (F_ESTOP | F_HELD) for a in after[5:])
+    check_within_limits(r.cfg, r.actuators())
+
+
+# -- limits that change while moving ------------------------------------------------------------
+
+
+def test_a_tighter_stroke_while_moving_is_reached_by_braking_not_a_step():
+    cfg = default_config()
+    drv = DriveController(cfg, DRV)
+    drv.s.p[:] = [0.38, 0.0, 0.0]
+    rows = []
+    t = 0.0
+    tight = cfg.model_copy(deep=True)
+    tight.gantry.limits.position_m = [0.05, 1.0, 0.5]
+    for k in range(4000):
+        if k == 10:
+            drv.apply(tight)
+        cmd = MotionCommand(Header(PID, CUE, k, 0), 0, 0, t, (0.38, 0, 0), (0, 0, 0), (0, 0, 0), (1, 0, 0, 0),
+                            (0, 0, 0), (0, 0, 0), 0, (0.0, 0.0, 0.0))
+        a = drv.on_command(cmd, t, 0)
+        rows.append([*a.axis_pos, *a.axis_vel, *a.axis_acc])
+        t += DT
+    rows = np.array(rows)
+    lim = cfg.gantry.limits
+    assert np.abs(np.diff(rows[:, 0])).max() <= lim.velocity_m_s[0] * DT * 1.0001
+    assert np.abs(np.diff(rows[:, 6])).max() <= lim.jerk_m_s3[0] * DT * 1.0001
+    assert abs(rows[-1, 0]) <= 0.05 + 1e-9 and abs(rows[-1, 3]) < 1e-6
+
+
+# -- single writer, sequence, flood -------------------------------------------------------------
+
+
+def command(seq, stream=CUE, p=(0.0, 0.0, 0.0), Om=(0.0, 0.0, 0.0), t=0.0):
+    return MotionCommand(Header(PID, stream, seq, 0), 0, 0, t, tuple(p), (0, 0, 0), (0, 0, 0), (1, 0, 0, 0),
+                         tuple(Om), (0, 0, 0), 0, (0.0, 0.0, 0.0))
+
+
+def test_a_forged_huge_sequence_number_cannot_silence_the_real_stream():
+    drv = DriveController(default_config(), DRV)
+    t = 0.0
+    for k in range(100):
+        assert drv.on_command(command(k), t, 0) is not None
+        t += DT
+    assert drv.on_command(command(2**64 - 1, p=(0.5, 0, 0)), t, 0) is None
+    for k in range(100, 200):
+        t += DT
+        assert drv.on_command(command(k), t, 0) is not None
+    assert drv.follower.counters["seq_jump"] == 1
+
+
+def test_a_strangers_stream_is_refused_while_the_real_one_lives_and_taken_after_its_death():
+    cfg = default_config()
+    drv = DriveController(cfg, DRV)
+    t = 0.0
+    for k in range(2000):
+        assert drv.on_command(command(k), t, 0) is not None
+        assert drv.on_command(command(k, stream=0xBAD, Om=(1.0, 0, 0)), t, 0) is None
+        t += DT
+    assert drv.follower.counters["foreign_stream"] == 2000
+    # the real producer dies; after the takeover time a new one (a restarted cueing) is followed
+    t += cfg.stages.command_timeout_ms * 1e-3 + DT
+    assert drv.on_command(command(0, stream=0xC0E2), t, 0) is not None
+
+
+def test_a_flood_is_rate_limited_and_counted():
+    drv = DriveController(default_config(), DRV)
+    sent = [drv.on_command(command(k), 0.0 + k * 1e-6, 0) for k in range(10_000)]
+    admitted = sum(a is not None for a in sent)
+    # a burst of 50, then 1.5 x the control rate over the 10 ms of the flood
+    assert admitted <= 50 + 1500 * 0.01 + 1 and drv.follower.counters["rate_limited"] == 10_000 - admitted
+
+
+def test_sequence_gate_drops_old_and_duplicates_and_counts_gaps():
+    g = StreamFollower(takeover_s=0.05, rate_hz=1e6, burst=1e6)
+    h = lambda s: Header(PID, 1, s, 0)  # noqa: E731
+    assert g.admit(h(0), 0.0) and g.admit(h(1), 0.0)
+    assert not g.admit(h(1), 0.0) and not g.admit(h(0), 0.0)
+    assert g.admit(h(5), 0.0) and g.gaps == 3
+    assert not g.admit(h(5 + 10_000), 0.001)  # a jump beyond max_jump while the stream lives
+    assert g.admit(h(5 + 10_000), 1.0)  # after silence: resync
+
+
+# -- the cueing side: clock, stale, poison, retune ----------------------------------------------
+
+
+def level_stream(r, t0, n, seq0=0, period=1 / 120, t_offset=0.0, stream=SRC, w=(0.0, 0.0, 0.0)):
+    """n level-flight samples at 120 Hz of real time from now on."""
+    seq = seq0
+    next_t = r.now
+    for _ in range(int(n * period / DT) + 1):
+        s = None
+        if r.now >= next_t - 1e-12:
+            s = vs(seq, t0 + t_offset + (seq - seq0) * period, w=w, stream=stream)
+            seq += 1
+            next_t += period
+        r.step(s)
+    return seq
+
+
+def test_a_stale_source_washes_out_and_a_resumed_one_is_followed_within_a_second():
+    r = Rig()
+    rec = maneuver("surge_step", duration_s=20.0)
+    r.fly(rec, t_end=6.0)
+    seq = r.seq
+    # the source stops for 2 s
+    for _ in range(2000):
+        r.step()
+    assert r.cue.stale and r.motion[-1].flags & F_STALE_SOURCE
+    # and resumes with its clock where it was (a paused sim): followed at once
+    k = len(r.motion)
+    level_stream(r, 6.0, 120, seq0=seq)
+    assert not r.cue.stale
+    assert not any(m.flags & F_STALE_SOURCE for m in r.motion[k + 20:])
+    assert r.cue.counters["time_not_increasing"] == 0
+    check_within_limits(r.cfg, r.actuators())
+
+
+@pytest.mark.parametrize("jump_s", [-30.0, -0.5, 0.0, 3.0, 1000.0])
+def test_a_source_whose_clock_jumps_is_followed_again_within_a_second(jump_s):
+    r = Rig()
+    seq = level_stream(r, 0.0, 240)
+    t_last = r.cue.last_sample[0]
+    received = r.cue.counters["received"]
+    level_stream(r, t_last + jump_s, 240, seq0=seq)
+    # within a second of the jump every sample is taken again
+    assert r.cue.counters["received"] - received >= 240 - 120
+    n = r.cue.counters["received"]
+    level_stream(r, t_last + jump_s + 2.0, 60, seq0=seq + 240)
+    assert r.cue.counters["received"] - n >= 59
+
+
+def test_a_restarted_source_is_taken_after_the_old_one_goes_quiet():
+    r = Rig()
+    level_stream(r, 0.0, 120)
+    for _ in range(600):  # the old source died
+        r.step()
+    n = r.cue.counters["received"]
+    level_stream(r, 0.0, 120, stream=0x77)  # a new stream, its clock from zero
+    assert r.cue.counters["received"] - n >= 119 and r.cue.counters["reanchors"] >= 1
+
+
+def test_impossible_vehicle_states_are_refused_and_never_poison_the_commands():
+    r = Rig()
+    seq = level_stream(r, 0.0, 120)
+    t = r.cue.last_sample[0]
+    bad = [vs(seq, t + 0.008, w=(1e300, 0, 0)), vs(seq + 1, t + 0.016, f=(0, 0, 1e6)),
+           vs(seq + 2, t + 0.008, w=(9.0, 0, 0))]  # 9 rad/s from 0 in 8 ms: 1100 rad/s^2
+    for b in bad:
+        r.step(b)
+    assert r.cue.counters["impossible_input"] == 3
+    level_stream(r, t + 0.016, 240, seq0=seq + 3)
+    rows = r.actuators()
+    check_within_limits(r.cfg, rows)
+    assert all(np.isfinite(m.Omega).all() for m in r.motion)
+
+
+def test_a_state_that_slips_through_is_recovered_from_within_a_second():
+    r = Rig()
+    rec = maneuver("coordinated_turn", duration_s=20.0)
+    r.fly(rec, t_end=5.0)
+    # something the checks let through leaves the washout with non-finite state
+    r.cue.engine.st[13:16] = np.nan
+    r.cue.engine.fz[:] = np.inf
+    k = len(r.motion)
+    r.fly(rec, t_end=1.0)
+    assert r.cue.counters["recoveries"] == 1
+    assert all(np.isfinite(m.Omega).all() and np.isfinite(m.p).all() for m in r.motion[k:])
+    assert not any(m.flags & F_STALE_SOURCE for m in r.motion[-100:])
+    check_within_limits(r.cfg, r.actuators())
+
+
+def test_a_live_retune_mid_turn_gives_no_gap_and_no_step_at_the_drives():
+    r = Rig()
+    rec = maneuver("coordinated_turn", duration_s=30.0)
+    r.fly(rec, t_end=5.0)
+    for i, gain in enumerate([0.5, 1.2, 0.8, 1.0, 0.3, 1.4]):
+        c = r.cfg.model_copy(deep=True)
+        c.cueing.tilt.gain = gain
+        c.cueing.rotational.gain = [gain, gain, 1.0]
+        c.cueing.translational.hp_wn_rad_s = [0.5 + 0.2 * i, 1.0, 1.0]
+        r.cue.apply(CueingController.prepare(c))
+        r.drv.apply(c)
+        r.fly(rec, t_end=0.4)
+    r.fly(rec, t_end=3.0)
+    assert not any(a.flags & F_HELD for a in r.out[200:])
+    rows = r.actuators()
+    check_within_limits(r.cfg, rows)
+    assert r.cue.engine.retunes >= 3
+
+
+def test_reanchoring_maps_vehicle_time_onto_the_next_tick():
+    r = Rig()
+    level_stream(r, 100.0, 12)
+    assert r.cue.tau0 == pytest.approx(100.0)
+    tau_next = r.cue.tau
+    assert math.isclose(r.cue.last_sample[0] + r.cue.offset, r.cue.last_pushed_t)
+    assert r.cue.last_pushed_t <= tau_next + 1 / 120
