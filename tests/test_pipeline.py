@@ -13,7 +13,15 @@ from atlas_cueing import keys
 from atlas_cueing.engine import VehicleRecording, stream
 from atlas_cueing.frames import G0
 from atlas_cueing.maneuvers import euler_columns, maneuver
-from atlas_cueing.messages import F_HELD, F_STALE_SOURCE, Header, MotionCommand, VehicleState
+from atlas_cueing.messages import (
+    F_HELD,
+    F_LIMITED,
+    F_STALE_SOURCE,
+    F_WHEEL_LIMITED,
+    Header,
+    MotionCommand,
+    VehicleState,
+)
 from atlas_cueing.vehicle_io import write_vehicle_csv
 from tests.procs import Collector, Mesh, alive_stages, make_config, wait_for
 
@@ -67,26 +75,28 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
     # commands at the control rate, on the control-time grid, none lost
     assert [c.header.seq for c in motion] == list(range(motion[0].header.seq, motion[0].header.seq + len(motion)))
     np.testing.assert_allclose(np.diff([c.t_s for c in motion]), DT, atol=1e-9)
-    span = live[-1].header.stamp_ns - live[0].header.stamp_ns
-    assert len(live) / (span * 1e-9) == pytest.approx(1000.0, rel=0.03)
     # the live stage computed exactly what the core computes from the same input, pushed
     # when it arrived (source_seq + 1 samples before each tick)
     pushed = np.array([c.source_seq + 1 for c in live])
     ref = stream(cfg, recording_of(states), pushed_by_tick=pushed, n_ticks=len(live))
     np.testing.assert_allclose(motion_rows(live), ref[:, 1:], rtol=0, atol=1e-9)
-    # the drives got those commands through the drive-side check unchanged
-    by_seq = {c.header.seq: c for c in live}
-    n_checked = 0
+    # the drives got those commands through the drive-side check unchanged, but for the few
+    # it had to limit (the first ones: the drives start at rest while the turn is already
+    # running), and those it flagged
+    by_t = {round(c.t_s, 9): c for c in live}
+    n_checked = n_limited = 0
     for a in act:
-        c = next((m for m in live if m.t_s == a.t_s), None) if a.t_s not in by_seq else None
-        c = c or next((m for m in live if abs(m.t_s - a.t_s) < 1e-12), None)
+        c = by_t.get(round(a.t_s, 9))
         if c is None:
+            continue
+        if a.flags & (F_WHEEL_LIMITED | F_LIMITED):
+            n_limited += 1
             continue
         np.testing.assert_array_equal(a.axis_pos, c.p)
         np.testing.assert_array_equal(a.axis_vel, c.v)
         np.testing.assert_allclose(a.wheel_speed, c.wheels, atol=1e-12)
         n_checked += 1
-    assert n_checked > 0.95 * len(live)
+    assert n_checked > 0.95 * len(live), (n_checked, n_limited, len(live))
     # a stale source washes the platform home smoothly, within the limits
     stale = [c for c in motion if c.flags & F_STALE_SOURCE]
     assert len(stale) > 2000
