@@ -1,53 +1,229 @@
 """Wire messages between stages: a versioned, fixed little-endian binary layout.
 
-Layouts are in ``docs/messages.md`` with byte offsets, so that a C or C++ drive controller
-decodes them with one ``struct`` and no dependency on this package. Why a fixed layout and
-not zenoh's typed serialization: a drive controller or a PLC gateway should not need a
-zenoh serializer to read a command, offsets known at compile time make decoding a copy,
-and a length check per message type catches truncation before any field is read.
+Each message is described by one table below (field, type, count, unit, doc); the
+``struct`` formats, byte offsets, ``FIELDS``/``fields()`` (CSV headers) and ``row()``
+order, encoding and decoding all come from it, and so do the offset tables of
+``docs/messages.md`` (``python -m atlas_cueing.messages --doc``; a test fails when the doc
+and the tables differ). The motion command's kinematic fields are :data:`COMMAND_ROW`,
+the same table ``washout`` takes its command row offsets (``C_*``) from.
 
-Every message starts with the same 40-byte header:
+Why a fixed layout and not zenoh's typed serialization: a drive controller or a PLC
+gateway should not need a zenoh serializer to read a command, offsets known at compile
+time make decoding a copy, and a length check per message type catches truncation before
+any field is read. A C or C++ drive controller decodes them with one ``struct`` and no
+dependency on this package.
 
-    magic "AT" | version u8 | type u8 | platform_id 16 bytes (ASCII, NUL padded)
-    | stream_id u32 | seq u64 | stamp_ns i64
-
-``stream_id`` is drawn at random when a publisher starts, so a restarted source is told
-from a reordered one; ``seq`` counts from 0 in each stream; ``stamp_ns`` is the sender's
-CLOCK_REALTIME in ns when the message was made. Commands also carry the ``seq`` and
-``stamp_ns`` of the vehicle state they were computed from, so latency can be traced end
-to end. Floats are IEEE 754 float64. Frames and units as in ``atlas_cueing.frames``.
+Every message starts with the same 40-byte header (:data:`HEADER_TABLE`). ``stream_id`` is
+drawn at random when a publisher starts, so a restarted source is told from a reordered
+one; ``seq`` counts from 0 in each stream; ``stamp_ns`` is the sender's CLOCK_REALTIME in
+ns when the message was made. Commands also carry the ``seq`` and ``stamp_ns`` of the
+vehicle state they were computed from, so latency can be traced end to end. Floats are
+IEEE 754 float64. Frames and units as in ``atlas_cueing.frames``.
 """
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import math
 import struct
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import ClassVar
+from pathlib import Path
+from typing import Any, ClassVar
 
 import numpy as np
+
+from .layout import Field, Layout
 
 MAGIC = b"AT"
 SCHEMA_VERSION = 1
 T_VEHICLE_STATE, T_MOTION_COMMAND, T_ACTUATOR_COMMAND = 1, 2, 3
 PLATFORM_ID_BYTES = 16
-
-HEADER = struct.Struct("<2sBB16sIQq")
-VEHICLE_BODY = struct.Struct("<d3d3d4d")
-MOTION_BODY = struct.Struct("<Qqd3d3d3d4d3d3dIHH")
-ACTUATOR_BODY = struct.Struct("<Qqd3d3d3dIHH")
 MAX_WHEELS = 64
 
 # Command flags
 F_STALE_SOURCE = 1  # no vehicle state for source_timeout_ms: washing back to home
 F_ESTOP = 2  # emergency stop: braking to rest at the deceleration limits, holding
 F_WHEEL_LIMITED = 4  # sphere rate scaled down to keep every wheel within its limits
-F_HELD = 8  # an invalid motion command was refused: the last good command is held
+# Set by the kinematics stage on the actuator commands it makes while it brakes to rest and
+# holds: no valid motion command came for stages.command_timeout_ms, or the e-stop is engaged.
+F_HELD = 8
+
+#: (bit, name, meaning) of each flag, for docs/messages.md
+FLAGS: tuple[tuple[int, str, str], ...] = (
+    (F_STALE_SOURCE, "STALE_SOURCE", "no vehicle state for `stages.source_timeout_ms`: washing back to home"),
+    (F_ESTOP, "ESTOP", "emergency stop: braking to rest at the deceleration limits, holding"),
+    (F_WHEEL_LIMITED, "WHEEL_LIMITED", "sphere rate scaled down to keep every wheel within its limits"),
+    (F_HELD, "HELD", "set by the kinematics stage while it brakes to rest and holds: no valid motion command "
+     "for `stages.command_timeout_ms`, or the e-stop engaged"),
+)
+
+# -- the tables ---------------------------------------------------------------------------------
+
+HEADER_TABLE = Layout("header", [
+    Field("magic", 2, type="char", doc='magic `"AT"`'),
+    Field("version", type="u8", doc="schema version (1)"),
+    Field("type", type="u8", doc="message type: 1 vehicle state, 2 motion command, 3 actuator command"),
+    Field("platform_id", PLATFORM_ID_BYTES, type="char", doc="platform id, ASCII, NUL padded"),
+    Field("stream_id", type="u32", doc="stream id: random per publisher start (a restart is a new stream)"),
+    Field("seq", type="u64", doc="sequence number, from 0 in each stream"),
+    Field("stamp_ns", type="i64", unit="ns", doc="stamp: sender's CLOCK_REALTIME when made"),
+])
+
+#: The engine's motion command row (``washout.C_*``, ``CueingEngine.tick``): float64, the
+#: fixed fields then one wheel speed per wheel. The motion command carries it as is.
+COMMAND_ROW = Layout("command row", [
+    Field("p", 3, "m", "gantry position in W", column="", suffixes="xyz"),
+    Field("v", 3, "m/s", "gantry velocity", column="v", suffixes="xyz"),
+    Field("a", 3, "m/s^2", "gantry acceleration", column="a", suffixes="xyz"),
+    Field("q_WC", 4, "", "q_WC: cockpit attitude, scalar first", column="q", suffixes="wxyz"),
+    Field("Omega", 3, "rad/s", "Omega: sphere angular velocity in W", column="w", suffixes="xyz"),
+    Field("Omega_dot", 3, "rad/s^2", "Omega_dot: sphere angular acceleration in W", column="dw", suffixes="xyz"),
+    Field("wheels", None, "rad/s", "wheel speeds, exact inverse kinematics", column="w"),
+])
+
+_SOURCE = [
+    Field("source_seq", type="u64", doc="source seq: seq of the vehicle state the command comes from (kinematics passes it through)"),
+    Field("source_stamp_ns", type="i64", unit="ns", doc="source stamp: that vehicle state's stamp"),
+]
+_COUNTS = [
+    Field("flags", type="u32", doc="flags (below)"),
+    Field("n", type="u16", doc="n: number of wheels"),
+    Field("reserved", type="u16", doc="reserved (0)"),
+]
+
+VEHICLE_TABLE = Layout("vehicle state", [
+    Field("t_s", unit="s", doc="t: vehicle (sim) time"),
+    Field("f_B", 3, "m/s^2", "f_B: specific force, body axes (level flight: 0, 0, -9.80665)", column="f",
+          suffixes="xyz"),
+    Field("w_B", 3, "rad/s", "w_B: body rates p, q, r", column="", suffixes="pqr"),
+    Field("q_NB", 4, "", "q_NB: attitude, scalar first", column="q", suffixes="wxyz"),
+])
+
+MOTION_TABLE = Layout("motion command", [
+    *_SOURCE,
+    Field("t_s", unit="s", doc="t: control time (on the control grid)"),
+    *COMMAND_ROW.fixed,
+    *_COUNTS,
+    *COMMAND_ROW.tail,
+])
+
+ACTUATOR_TABLE = Layout("actuator command", [
+    *_SOURCE,
+    Field("t_s", unit="s", doc="t: control time"),
+    Field("axis_pos", 3, "m", "gantry axis positions x, y, z", column="", suffixes="xyz"),
+    Field("axis_vel", 3, "m/s", "axis velocities", column="v", suffixes="xyz"),
+    Field("axis_acc", 3, "m/s^2", "axis accelerations", column="a", suffixes="xyz"),
+    *_COUNTS,
+    Field("wheel_speed", None, "rad/s", "wheel speeds", column="w"),
+    Field("wheel_accel", None, "rad/s^2", "wheel accelerations", column="dw"),
+])
+
+HEADER = struct.Struct(HEADER_TABLE.struct_format())
+VEHICLE_BODY = struct.Struct(VEHICLE_TABLE.struct_format())
+MOTION_BODY = struct.Struct(MOTION_TABLE.struct_format())
+ACTUATOR_BODY = struct.Struct(ACTUATOR_TABLE.struct_format())
+
+#: CSV columns (recorder) lead with these fields when a message has them, then every float
+#: field in table order.
+CSV_LEAD = ("t_s", "source_seq", "flags")
+_DERIVED = ("n", "reserved")  # on the wire, not attributes: the wheel count and a zero
+
+
+def csv_fields(table: Layout) -> tuple[str, ...]:
+    lead = tuple(k for k in CSV_LEAD if k in table)
+    return lead + tuple(f.name for f in table.fields if f.type == "f64" and f.name not in lead)
 
 
 class DecodeError(ValueError):
     """A payload that is not a valid message; the reason is in the text."""
+
+
+class _Codec:
+    """Encoding and decoding of one message body, generated from its table."""
+
+    def __init__(self, table: Layout, kind: str) -> None:
+        self.table, self.kind = table, kind
+        self.body = struct.Struct(table.struct_format())
+        self.slots: list[tuple[str, int, int]] = []  # (name, index in the unpacked tuple, count)
+        self.floats: list[int] = []  # indices of the float64 values (checked finite)
+        i = 0
+        for f in table.fixed:
+            c = 1 if f.type == "char" else (f.count or 0)
+            self.slots.append((f.name, i, c))
+            if f.type == "f64":
+                self.floats.extend(range(i, i + c))
+            i += c
+        self.n_index = next((j for name, j, _ in self.slots if name == "n"), None)
+        self.tail = [f.name for f in table.tail]
+        self.attrs = [name for name, _, _ in self.slots if name not in _DERIVED] + self.tail
+        self.csv = csv_fields(table)
+
+    def size(self, n: int = 0) -> int:
+        return HEADER.size + self.body.size + 8 * len(self.tail) * n
+
+    def encode(self, msg: Any) -> bytes:
+        n = len(getattr(msg, self.tail[0])) if self.tail else 0
+        vals: list[Any] = []
+        for name, _, c in self.slots:
+            if name == "n":
+                vals.append(n)
+            elif name == "reserved":
+                vals.append(0)
+            elif c == 1:
+                vals.append(getattr(msg, name))
+            else:
+                v = getattr(msg, name)
+                if len(v) != c:
+                    raise ValueError(f"{self.kind}: {name} has {len(v)} elements, expected {c}")
+                vals.extend(v)
+        tail: list[float] = []
+        for name in self.tail:
+            v = getattr(msg, name)
+            if len(v) != n:
+                raise ValueError(f"{self.kind}: {' and '.join(self.tail)} differ in length")
+            tail.extend(v)
+        return self.body.pack(*vals) + struct.pack(f"<{len(tail)}d", *tail)
+
+    def decode(self, buf: bytes) -> dict[str, Any]:
+        b = self.body.unpack_from(buf, HEADER.size)
+        n = 0
+        if self.n_index is not None:
+            n = b[self.n_index]
+            if n > MAX_WHEELS or len(buf) != self.size(n):
+                raise DecodeError(f"{self.kind} with {n} wheels must be {self.size(n)} bytes, got {len(buf)}")
+        elif len(buf) != self.size():
+            raise DecodeError(f"{self.kind} is {self.size()} bytes, got {len(buf)}")
+        w = struct.unpack_from(f"<{len(self.tail) * n}d", buf, HEADER.size + self.body.size)
+        _finite(self.kind, [b[i] for i in self.floats] + list(w))
+        out: dict[str, Any] = {}
+        for name, i, c in self.slots:
+            if name not in _DERIVED:
+                out[name] = b[i] if c == 1 else b[i:i + c]
+        for k, name in enumerate(self.tail):
+            out[name] = w[k * n:(k + 1) * n]
+        return out
+
+    def fields(self, n: int) -> list[str]:
+        return self.table.columns(n, self.csv)
+
+    def row(self, msg: Any) -> list[float]:
+        out: list[float] = []
+        for name in self.csv:
+            v = getattr(msg, name)
+            if isinstance(v, tuple | list | np.ndarray):
+                out.extend(v)
+            else:
+                out.append(v)
+        return out
+
+    def check(self, cls: type) -> None:
+        """The dataclass declares exactly the table's fields, in table order (after the header)."""
+        names = [f.name for f in dataclasses.fields(cls)]
+        if names[0] != "header" or names[1:] != self.attrs:
+            raise TypeError(f"{cls.__name__} fields {names[1:]} do not match the {self.kind} table {self.attrs}")
 
 
 def _pid_bytes(platform_id: str) -> bytes:
@@ -103,13 +279,18 @@ def message_type(buf: bytes) -> int:
     return buf[3]
 
 
+_VEHICLE = _Codec(VEHICLE_TABLE, "vehicle state")
+_MOTION = _Codec(MOTION_TABLE, "motion command")
+_ACTUATOR = _Codec(ACTUATOR_TABLE, "actuator command")
+
+
 @dataclass
 class VehicleState:
     """Vehicle motion at sim time t_s [s]: f_B [m/s^2], w_B [rad/s], q_NB (scalar first)."""
 
     TYPE: ClassVar[int] = T_VEHICLE_STATE
-    SIZE: ClassVar[int] = HEADER.size + VEHICLE_BODY.size
-    FIELDS: ClassVar[tuple[str, ...]] = ("t_s", "fx", "fy", "fz", "p", "q", "r", "qw", "qx", "qy", "qz")
+    SIZE: ClassVar[int] = _VEHICLE.size()
+    FIELDS: ClassVar[tuple[str, ...]] = tuple(_VEHICLE.fields(0))
 
     header: Header
     t_s: float
@@ -118,25 +299,24 @@ class VehicleState:
     q_NB: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)
 
     def encode(self) -> bytes:
-        return _pack_header(self.header, self.TYPE) + VEHICLE_BODY.pack(self.t_s, *self.f_B, *self.w_B, *self.q_NB)
+        return _pack_header(self.header, self.TYPE) + _VEHICLE.encode(self)
 
     @classmethod
     def decode(cls, buf: bytes) -> VehicleState:
         h = _decode_header(buf, cls.TYPE, cls.SIZE)
-        if len(buf) != cls.SIZE:
-            raise DecodeError(f"vehicle state is {cls.SIZE} bytes, got {len(buf)}")
-        v = VEHICLE_BODY.unpack_from(buf, HEADER.size)
-        _finite("vehicle state", v)
-        qn = math.sqrt(sum(x * x for x in v[7:11]))
+        v = _VEHICLE.decode(buf)
+        q = v["q_NB"]
+        qn = math.sqrt(sum(x * x for x in q))
         if abs(qn - 1.0) > 1e-3:
             raise DecodeError(f"vehicle state: attitude quaternion has norm {qn:.6g}, not 1")
-        return cls(h, v[0], v[1:4], v[4:7], tuple(x / qn for x in v[7:11]))  # type: ignore[arg-type]
+        v["q_NB"] = tuple(x / qn for x in q)
+        return cls(h, **v)
 
     def fields(self) -> list[str]:
         return list(self.FIELDS)
 
     def row(self) -> list[float]:
-        return [self.t_s, *self.f_B, *self.w_B, *self.q_NB]
+        return _VEHICLE.row(self)
 
 
 @dataclass
@@ -145,7 +325,7 @@ class MotionCommand:
 
     p, v, a: gantry position [m], velocity [m/s], acceleration [m/s^2] in W; q_WC: cockpit
     attitude; Omega, Omega_dot: sphere rate [rad/s] and angular acceleration [rad/s^2] in
-    W; wheels: exact inverse-kinematics wheel speeds [rad/s].
+    W; wheels: exact inverse-kinematics wheel speeds [rad/s]. Layout: :data:`MOTION_TABLE`.
     """
 
     TYPE: ClassVar[int] = T_MOTION_COMMAND
@@ -165,41 +345,47 @@ class MotionCommand:
 
     @staticmethod
     def size(n: int) -> int:
-        return HEADER.size + MOTION_BODY.size + 8 * n
+        return _MOTION.size(n)
 
     def encode(self) -> bytes:
-        n = len(self.wheels)
-        return (_pack_header(self.header, self.TYPE)
-                + MOTION_BODY.pack(self.source_seq, self.source_stamp_ns, self.t_s, *self.p, *self.v, *self.a,
-                                   *self.q_WC, *self.Omega, *self.Omega_dot, self.flags, n, 0)
-                + struct.pack(f"<{n}d", *self.wheels))
+        return _pack_header(self.header, self.TYPE) + _MOTION.encode(self)
 
     @classmethod
     def decode(cls, buf: bytes) -> MotionCommand:
         h = _decode_header(buf, cls.TYPE, cls.size(0))
-        b = MOTION_BODY.unpack_from(buf, HEADER.size)
-        n = b[23]
-        if n > MAX_WHEELS or len(buf) != cls.size(n):
-            raise DecodeError(f"motion command with {n} wheels must be {cls.size(n)} bytes, got {len(buf)}")
-        wheels = struct.unpack_from(f"<{n}d", buf, HEADER.size + MOTION_BODY.size)
-        _finite("motion command", b[2:23] + wheels)
-        return cls(h, b[0], b[1], b[2], b[3:6], b[6:9], b[9:12], b[12:16], b[16:19], b[19:22], b[22], wheels)
+        return cls(h, **_MOTION.decode(buf))
 
     @classmethod
     def from_row(cls, header: Header, source_seq: int, source_stamp_ns: int, t_s: float, row: np.ndarray,
                  flags: int = 0) -> MotionCommand:
-        """From an engine command row (layout ``washout.COMMAND_FIELDS`` then wheels)."""
+        """From an engine command row (layout :data:`COMMAND_ROW`, as ``washout.C_*``)."""
         r = row.tolist()
-        return cls(header, source_seq, source_stamp_ns, t_s, tuple(r[0:3]), tuple(r[3:6]), tuple(r[6:9]),
-                   tuple(r[9:13]), tuple(r[13:16]), tuple(r[16:19]), flags, tuple(r[19:]))
+        return cls(header, source_seq, source_stamp_ns, t_s, flags=flags, **_split_row(r))
 
     def fields(self) -> list[str]:
-        return ["t_s", "source_seq", "flags", "x", "y", "z", "vx", "vy", "vz", "ax", "ay", "az", "qw", "qx", "qy",
-                "qz", "wx", "wy", "wz", "dwx", "dwy", "dwz", *[f"w{k + 1}" for k in range(len(self.wheels))]]
+        return _MOTION.fields(len(self.wheels))
 
     def row(self) -> list[float]:
-        return [self.t_s, self.source_seq, self.flags, *self.p, *self.v, *self.a, *self.q_WC, *self.Omega,
-                *self.Omega_dot, *self.wheels]
+        return _MOTION.row(self)
+
+
+_ROW_SLICES = [(f.name, COMMAND_ROW.slice(f.name)) for f in COMMAND_ROW.fields]
+
+
+def _split_row(r: list[float]) -> dict[str, tuple]:
+    return {name: tuple(r[s]) for name, s in _ROW_SLICES}
+
+
+def command_row(**fields: Any) -> np.ndarray:
+    """An engine command row (:data:`COMMAND_ROW`) from its fields by name, e.g. for a
+    brake: ``command_row(p=p, v=v, a=a, q_WC=q, Omega=Om, Omega_dot=np.zeros(3), wheels=G @ Om)``."""
+    if set(fields) != {f.name for f in COMMAND_ROW.fields}:
+        raise ValueError(f"a command row needs exactly the fields {[f.name for f in COMMAND_ROW.fields]}")
+    n = len(fields[COMMAND_ROW.tail[0].name])
+    row = np.empty(COMMAND_ROW.size + n)
+    for name, s in _ROW_SLICES:
+        row[s] = fields[name]
+    return row
 
 
 @dataclass
@@ -207,7 +393,7 @@ class ActuatorCommand:
     """What the drives get at control time t_s [s].
 
     Gantry axis position [m], velocity [m/s], acceleration [m/s^2] per axis x, y, z; wheel
-    speeds [rad/s] and wheel accelerations [rad/s^2] per wheel.
+    speeds [rad/s] and wheel accelerations [rad/s^2] per wheel. Layout: :data:`ACTUATOR_TABLE`.
     """
 
     TYPE: ClassVar[int] = T_ACTUATOR_COMMAND
@@ -225,37 +411,26 @@ class ActuatorCommand:
 
     @staticmethod
     def size(n: int) -> int:
-        return HEADER.size + ACTUATOR_BODY.size + 16 * n
+        return _ACTUATOR.size(n)
 
     def encode(self) -> bytes:
-        n = len(self.wheel_speed)
-        if len(self.wheel_accel) != n:
-            raise ValueError("wheel_speed and wheel_accel differ in length")
-        return (_pack_header(self.header, self.TYPE)
-                + ACTUATOR_BODY.pack(self.source_seq, self.source_stamp_ns, self.t_s, *self.axis_pos,
-                                     *self.axis_vel, *self.axis_acc, self.flags, n, 0)
-                + struct.pack(f"<{2 * n}d", *self.wheel_speed, *self.wheel_accel))
+        return _pack_header(self.header, self.TYPE) + _ACTUATOR.encode(self)
 
     @classmethod
     def decode(cls, buf: bytes) -> ActuatorCommand:
         h = _decode_header(buf, cls.TYPE, cls.size(0))
-        b = ACTUATOR_BODY.unpack_from(buf, HEADER.size)
-        n = b[13]
-        if n > MAX_WHEELS or len(buf) != cls.size(n):
-            raise DecodeError(f"actuator command with {n} wheels must be {cls.size(n)} bytes, got {len(buf)}")
-        w = struct.unpack_from(f"<{2 * n}d", buf, HEADER.size + ACTUATOR_BODY.size)
-        _finite("actuator command", b[2:12] + w)
-        return cls(h, b[0], b[1], b[2], b[3:6], b[6:9], b[9:12], b[12], w[:n], w[n:])
+        return cls(h, **_ACTUATOR.decode(buf))
 
     def fields(self) -> list[str]:
-        n = len(self.wheel_speed)
-        return ["t_s", "source_seq", "flags", "x", "y", "z", "vx", "vy", "vz", "ax", "ay", "az",
-                *[f"w{k + 1}" for k in range(n)], *[f"dw{k + 1}" for k in range(n)]]
+        return _ACTUATOR.fields(len(self.wheel_speed))
 
     def row(self) -> list[float]:
-        return [self.t_s, self.source_seq, self.flags, *self.axis_pos, *self.axis_vel, *self.axis_acc,
-                *self.wheel_speed, *self.wheel_accel]
+        return _ACTUATOR.row(self)
 
+
+_VEHICLE.check(VehicleState)
+_MOTION.check(MotionCommand)
+_ACTUATOR.check(ActuatorCommand)
 
 Message = VehicleState | MotionCommand | ActuatorCommand
 DECODERS: dict[int, Callable[[bytes], Message]] = {
@@ -298,3 +473,79 @@ class SequenceGate:
             self.gaps += h.seq - self.last_seq - 1
         self.last_seq = h.seq
         return True
+
+
+# -- docs/messages.md -----------------------------------------------------------------------------
+
+DOC_BEGIN = "<!-- BEGIN generated by `python -m atlas_cueing.messages --doc`: edit the tables in messages.py -->"
+DOC_END = "<!-- END generated -->"
+
+
+def _md_table(table: Layout, base: int) -> list[str]:
+    lines = ["| offset | type | field |", "|---|---|---|"]
+    fixed_end = base + table.nbytes
+    for f in table.fields:
+        if f.variable:
+            k = table.tail.index(f)
+            off = str(fixed_end) if k == 0 else f"{fixed_end} + {8 * k}n"
+            typ = f"{f.type}[n]"
+        else:
+            off = str(base + table.byte_offset(f.name))
+            typ = f.type if f.count == 1 else f"{f.type}[{f.count}]"
+        unit = f" [{f.unit}]" if f.unit else ""
+        lines.append(f"| {off} | {typ} | {f.doc}{unit} |")
+    return lines
+
+
+def _size_text(codec: _Codec) -> str:
+    per = 8 * len(codec.tail)
+    return f"{codec.size()} + {per} n bytes" if per else f"{codec.size()} bytes"
+
+
+def markdown_tables() -> str:
+    """The byte-offset tables of every message and the flags, as in ``docs/messages.md``."""
+    out = [f"## Header ({HEADER.size} bytes, every message)", "", *_md_table(HEADER_TABLE, 0), ""]
+    for title, mtype, codec in (("Vehicle state", T_VEHICLE_STATE, _VEHICLE),
+                                ("Motion command", T_MOTION_COMMAND, _MOTION),
+                                ("Actuator command", T_ACTUATOR_COMMAND, _ACTUATOR)):
+        out += [f"## {title} (type {mtype}, {_size_text(codec)})", "", *_md_table(codec.table, HEADER.size), ""]
+    out += ["## Flags", "", "| bit | name | meaning |", "|---|---|---|"]
+    out += [f"| {bit} | {name} | {meaning} |" for bit, name, meaning in FLAGS]
+    return "\n".join(out) + "\n"
+
+
+def doc_section(text: str) -> str:
+    """The generated part of a docs/messages.md text (between the markers)."""
+    try:
+        start = text.index(DOC_BEGIN) + len(DOC_BEGIN)
+        end = text.index(DOC_END, start)
+    except ValueError:
+        raise ValueError("no generated section (markers missing)") from None
+    return text[start:end].strip("\n") + "\n"
+
+
+def with_doc_section(text: str) -> str:
+    """``text`` with its generated section replaced by the current tables."""
+    start = text.index(DOC_BEGIN) + len(DOC_BEGIN)
+    end = text.index(DOC_END, start)
+    return text[:start] + "\n\n" + markdown_tables() + "\n" + text[end:]
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m atlas_cueing.messages", description=__doc__.splitlines()[0])
+    ap.add_argument("--doc", action="store_true", help="print the byte-offset tables (markdown)")
+    ap.add_argument("--write", metavar="FILE", help="with --doc: replace the generated section of FILE")
+    args = ap.parse_args(argv)
+    if not args.doc:
+        ap.print_help()
+        return 2
+    if args.write:
+        p = Path(args.write)
+        p.write_text(with_doc_section(p.read_text()))
+    else:
+        sys.stdout.write(markdown_tables())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -117,3 +117,69 @@ def test_sequence_gate_drops_old_and_duplicates_and_accepts_a_restarted_stream()
 def test_platform_id_longer_than_its_field_is_refused():
     with pytest.raises(ValueError, match="longer than 16"):
         VehicleState(Header("x" * 17, 0, 0, 0), 0.0, (0, 0, 0), (0, 0, 0)).encode()
+
+
+def test_golden_bytes_of_schema_version_1():
+    """The wire bytes, packed by hand with the v1 formats (independent of the tables), and
+    pinned by hash: a change of the tables that moves a byte fails here."""
+    import hashlib
+
+    head = struct.pack("<2sBB16sIQq", b"AT", 1, 0, b"atlas1".ljust(16, b"\0"), 0xDEADBEEF, 42,
+                       1_700_000_000_123_456_789)
+    typed = lambda t: head[:3] + bytes([t]) + head[4:]  # noqa: E731
+    v = typed(1) + struct.pack("<d3d3d4d", 12.5, 0.1, -0.2, -9.80665, 0.01, 0.02, 0.03, 1.0, 0.0, 0.0, 0.0)
+    m = typed(2) + struct.pack("<Qqd3d3d3d4d3d3dIHH3d", 41, 1_700_000_000_000_000_000, 3.25, 0.1, 0.2, 0.3,
+                               0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 0.0, 0.0, 0.0, 0.01, 0.02, 0.03, 0.1, 0.2, 0.3,
+                               5, 3, 0, 0.0, 1.5, 3.0)
+    a = typed(3) + struct.pack("<Qqd3d3d3dIHH4d", 41, 7, 3.25, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9,
+                               0, 2, 0, 0.0, 1.0, -0.0, -2.0)
+    assert vehicle().encode() == v
+    assert motion(3).encode() == m
+    assert actuator(2).encode() == a
+    digests = [hashlib.sha256(b).hexdigest()[:16] for b in (v, m, a)]
+    assert digests == ["f7b1542eaf7ded66", "a44b9e24dad1a402", "3da04fe138a416dd"]
+
+
+def test_csv_columns_and_rows_come_from_the_tables():
+    assert VehicleState.FIELDS == ("t_s", "fx", "fy", "fz", "p", "q", "r", "qw", "qx", "qy", "qz")
+    m = motion(2)
+    assert m.fields() == ["t_s", "source_seq", "flags", "x", "y", "z", "vx", "vy", "vz", "ax", "ay", "az",
+                          "qw", "qx", "qy", "qz", "wx", "wy", "wz", "dwx", "dwy", "dwz", "w1", "w2"]
+    assert len(m.row()) == len(m.fields()) and m.row()[:3] == [3.25, 41, 5]
+    a = actuator(2)
+    assert a.fields()[-4:] == ["w1", "w2", "dw1", "dw2"] and len(a.row()) == len(a.fields())
+    assert vehicle().row() == [12.5, 0.1, -0.2, -9.80665, 0.01, 0.02, 0.03, 1.0, 0.0, 0.0, 0.0]
+
+
+def test_motion_command_row_is_the_washout_command_row():
+    from atlas_cueing import washout
+    from atlas_cueing.messages import COMMAND_ROW, command_row
+
+    assert washout.COMMAND_FIELDS == tuple(COMMAND_ROW.columns(0))
+    assert (washout.C_P, washout.C_V, washout.C_A, washout.C_Q, washout.C_OM, washout.C_OMD, washout.C_WHEELS) == \
+        (0, 3, 6, 9, 13, 16, 19)
+    row = np.arange(washout.C_WHEELS + 3, dtype=float)
+    m = MotionCommand.from_row(H, 1, 2, 0.5, row, 4)
+    assert m.p == (0.0, 1.0, 2.0) and m.q_WC == (9.0, 10.0, 11.0, 12.0) and m.wheels == (19.0, 20.0, 21.0)
+    assert m.Omega_dot == tuple(row[washout.C_OMD:washout.C_OMD + 3])
+    back = command_row(p=m.p, v=m.v, a=m.a, q_WC=m.q_WC, Omega=m.Omega, Omega_dot=m.Omega_dot, wheels=m.wheels)
+    np.testing.assert_array_equal(back, row)
+
+
+def test_docs_offset_tables_are_the_tables():
+    """docs/messages.md holds the generated tables; regenerate with
+    ``python -m atlas_cueing.messages --doc --write docs/messages.md``."""
+    from pathlib import Path
+
+    from atlas_cueing.messages import doc_section, markdown_tables
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "messages.md").read_text()
+    assert doc_section(doc) == markdown_tables()
+
+
+def test_offsets_of_the_tables_are_the_v1_offsets():
+    from atlas_cueing.messages import ACTUATOR_TABLE, MOTION_TABLE
+
+    assert MOTION_TABLE.byte_offset("flags") == 176 and MOTION_TABLE.byte_offset("n") == 180
+    assert MOTION_TABLE.nbytes == 184 and ACTUATOR_TABLE.nbytes == 104
+    assert ACTUATOR_TABLE.byte_offset("axis_acc") == 72
