@@ -30,10 +30,23 @@ import numpy as np
 from .config import ConditioningConfig
 from .frames import qexp, qlog, qmul, qnormalize
 from .jit import compiled, flush
+from .layout import Field, Layout
 
 N_CH = 6
-SEG_T, SEG_FADE, SEG_X, SEG_XD, SEG_OFF, SEG_Q, SEG_QOFF, SEG_HMAX = 0, 1, 2, 8, 14, 20, 24, 27
-SEG_LEN = 28
+#: The segment vector (one table, ``atlas_cueing.layout``; plain int constants for numba)
+SEGMENT = Layout("conditioning segment", [
+    Field("t", unit="s", doc="time of the sample"),
+    Field("fade", unit="s", doc="fade-out time of the jump at the sample"),
+    Field("x", N_CH, doc="filtered channels f_B, w_B"),
+    Field("xd", N_CH, doc="their rates, for the extrapolation"),
+    Field("off", N_CH, doc="jump of each channel at the sample, faded out"),
+    Field("q", 4, doc="attitude of the sample, scalar first"),
+    Field("qoff", 3, unit="rad", doc="attitude jump (rotation vector), faded out"),
+    Field("hmax", unit="s", doc="longest extrapolation"),
+])
+SEG_T, SEG_FADE, SEG_X, SEG_XD, SEG_OFF, SEG_Q, SEG_QOFF, SEG_HMAX = SEGMENT.offsets(
+    "t", "fade", "x", "xd", "off", "q", "qoff", "hmax")
+SEG_LEN = SEGMENT.size
 #: Initial variance of the rate states [(unit/s)^2].
 P0_RATE = 100.0
 

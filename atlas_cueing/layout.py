@@ -18,6 +18,7 @@ only follow every fixed field, and each tail field holds ``n`` elements.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 
@@ -116,7 +117,7 @@ class Layout:
             pos = self._offset[f.name] + (f.count or 0)
         # no overlap: sorted by offset, each fixed field ends where (or before) the next starts
         fixed = sorted((f for f in self.fields if not f.variable), key=lambda f: self._offset[f.name])
-        for a, b in zip(fixed, fixed[1:], strict=False):
+        for a, b in itertools.pairwise(fixed):
             end = self._offset[a.name] + (a.count or 0)
             if end > self._offset[b.name]:
                 self._fail(f"fields {a.name!r} [{self._offset[a.name]}, {end}) and {b.name!r} "
@@ -143,7 +144,7 @@ class Layout:
                 self._fail(f"contiguous group {group!r} names unknown field {n!r}")
             if self._by_name[n].variable:
                 self._fail(f"contiguous group {group!r} holds the variable-length field {n!r}")
-        for a, b in zip(names, names[1:], strict=False):
+        for a, b in itertools.pairwise(names):
             end = self._offset[a] + (self._by_name[a].count or 0)
             if end != self._offset[b]:
                 self._fail(f"contiguous group {group!r}: {b!r} starts at {self._offset[b]}, not where {a!r} "

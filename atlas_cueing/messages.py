@@ -85,7 +85,8 @@ COMMAND_ROW = Layout("command row", [
 ])
 
 _SOURCE = [
-    Field("source_seq", type="u64", doc="source seq: seq of the vehicle state the command comes from (kinematics passes it through)"),
+    Field("source_seq", type="u64",
+          doc="source seq: seq of the vehicle state the command comes from (kinematics passes it through)"),
     Field("source_stamp_ns", type="i64", unit="ns", doc="source stamp: that vehicle state's stamp"),
 ]
 _COUNTS = [

@@ -37,31 +37,51 @@ from . import filters as flt
 from .config import PlatformConfig
 from .frames import G0, qexp, qlog, qmul, qnormalize, qrotate, qrotate_inv, rotation_between
 from .jit import compiled
+from .layout import Field, Layout
+from .messages import COMMAND_ROW
 from .workspace import limit_axis
 
 MODES = {"classical": 0, "unlimited": 1, "attitude": 2}
 CLASSICAL, UNLIMITED, ATTITUDE = 0, 1, 2
 
-# Filter bank slots (each axis i = 0, 1, 2 at slot + i)
-F_POS, F_VEL, F_ACC, F_TILT, F_RATE, F_ANG = 0, 3, 6, 9, 12, 15
-N_FILTERS = 18
+# The layouts of the flat float64 vectors of the compiled tick, one table each
+# (``atlas_cueing.layout``: offsets generated, overlap and contiguity checked at import).
+# The constants are plain module-level ints: numba freezes them into the compiled tick.
 
-# Parameter vector
-P_DT, P_MODE, P_TILT_GAIN, P_TILT_RATE, P_TILT_K, P_TILT_MAX, P_KP, P_KV = range(8)
-P_POS, P_VEL, P_ACC, P_JERK, P_TGAIN, P_RGAIN = 8, 11, 14, 17, 20, 23
-P_DC = 26  # DC gain of each filter slot (N_FILTERS values), for steady-state starts
-N_PARAMS = P_DC + 18
+#: Filter bank slots (each axis i = 0, 1, 2 at slot + i)
+FILTERS = Layout("washout filters", [Field(k, 3) for k in ("pos", "vel", "acc", "tilt", "rate", "ang")])
+F_POS, F_VEL, F_ACC, F_TILT, F_RATE, F_ANG = FILTERS.offsets("pos", "vel", "acc", "tilt", "rate", "ang")
+N_FILTERS = FILTERS.size
 
-# State vector
-S_Q, S_P, S_V, S_A, S_OM, S_TILT, S_INIT, S_CLAMPS = 0, 4, 7, 10, 13, 16, 18, 19
-S_FU = 20  # the last input of each filter slot (N_FILTERS values), for bumpless retuning
+#: Parameter vector
+PARAMS = Layout("washout parameters", [
+    Field("dt", unit="s"), Field("mode"), Field("tilt_gain"), Field("tilt_rate", unit="rad/s"),
+    Field("tilt_k", unit="1/s"), Field("tilt_max", unit="rad"), Field("kp", unit="1/s^2"), Field("kv", unit="1/s"),
+    Field("pos", 3, "m"), Field("vel", 3, "m/s"), Field("acc", 3, "m/s^2"), Field("jerk", 3, "m/s^3"),
+    Field("tgain", 3), Field("rgain", 3),
+    Field("dc", N_FILTERS, doc="DC gain of each filter slot, for steady-state starts"),
+])
+P_DT, P_MODE, P_TILT_GAIN, P_TILT_RATE, P_TILT_K, P_TILT_MAX, P_KP, P_KV = PARAMS.offsets(
+    "dt", "mode", "tilt_gain", "tilt_rate", "tilt_k", "tilt_max", "kp", "kv")
+P_POS, P_VEL, P_ACC, P_JERK, P_TGAIN, P_RGAIN = PARAMS.offsets("pos", "vel", "acc", "jerk", "tgain", "rgain")
+P_DC = PARAMS.offset("dc")
+N_PARAMS = PARAMS.size
+
+#: State vector; ``_initialise`` zeroes ``st[S_P:S_OM + 3]``, so p, v, a, om stay contiguous
+STATE = Layout("washout state", [
+    Field("q", 4), Field("p", 3, "m"), Field("v", 3, "m/s"), Field("a", 3, "m/s^2"), Field("om", 3, "rad/s"),
+    Field("tilt", 2, "rad"), Field("init"), Field("clamps"),
+    Field("fu", N_FILTERS, doc="the last input of each filter slot, for bumpless retuning"),
+], contiguous={"motion": ("p", "v", "a", "om")})
+S_Q, S_P, S_V, S_A, S_OM, S_TILT, S_INIT, S_CLAMPS = STATE.offsets(
+    "q", "p", "v", "a", "om", "tilt", "init", "clamps")
+S_FU = STATE.offset("fu")
 INIT_FRESH, INIT_RUNNING, INIT_PRESET = 0.0, 1.0, 2.0
-N_STATE = S_FU + 18
+N_STATE = STATE.size
 
-# Command row: p(3) v(3) a(3) q_WC(4) Omega(3) Omega_dot(3) wheels(n)
-C_P, C_V, C_A, C_Q, C_OM, C_OMD, C_WHEELS = 0, 3, 6, 9, 13, 16, 19
-COMMAND_FIELDS = ("x", "y", "z", "vx", "vy", "vz", "ax", "ay", "az", "qw", "qx", "qy", "qz",
-                  "wx", "wy", "wz", "dwx", "dwy", "dwz")
+#: Command row: p(3) v(3) a(3) q_WC(4) Omega(3) Omega_dot(3) wheels(n), the motion command's table
+C_P, C_V, C_A, C_Q, C_OM, C_OMD, C_WHEELS = COMMAND_ROW.offsets("p", "v", "a", "q_WC", "Omega", "Omega_dot", "wheels")
+COMMAND_FIELDS = tuple(COMMAND_ROW.columns())
 
 
 @dataclass(frozen=True)
