@@ -20,8 +20,10 @@ import numpy as np
 from .atomic import atomic_write_text
 from .engine import VehicleRecording
 from .frames import G0, quaternion_from_euler
+from .messages import COMMAND_ROW, VEHICLE_TABLE
 
-REQUIRED = ("t", "fx", "fy", "fz", "p", "q", "r")
+#: t, then the vehicle state's f_B and w_B columns (fx, fy, fz, p, q, r)
+REQUIRED = ("t", *VEHICLE_TABLE.columns(names=("f_B", "w_B")))
 ATTITUDE = ("phi", "theta", "psi")
 #: Plausibility limits: beyond these a value is a unit or encoding error, not a vehicle.
 MAX_SPECIFIC_FORCE_M_S2 = 30.0 * G0
@@ -99,17 +101,18 @@ def _check_row(p: Path, line: int, cols: list[str], vals: list[float]) -> None:
             raise InputError(f"{p}: row {line}, column {c}: {v:g} rad is not a plausible angle")
 
 
+#: The commands CSV contract: t, then these fields of the engine command row (``COMMAND_ROW``);
+#: the sphere's angular acceleration is not in it.
+COMMAND_CSV_FIELDS = ("p", "v", "a", "q_WC", "Omega", "wheels")
+
+
 def command_header(n_wheels: int) -> list[str]:
-    return ["t", "x", "y", "z", "vx", "vy", "vz", "ax", "ay", "az", "qw", "qx", "qy", "qz", "wx", "wy", "wz",
-            *[f"w{k + 1}" for k in range(n_wheels)]]
+    return ["t", *COMMAND_ROW.columns(n_wheels, COMMAND_CSV_FIELDS)]
 
 
 def command_columns(out: np.ndarray, n_wheels: int) -> np.ndarray:
-    """The CSV columns of an engine output (t, p, v, a, q_WC, Omega, wheel speeds)."""
-    from .washout import C_OMD, C_WHEELS
-
-    # out: t then the command row; drop the angular acceleration (not in the CSV contract)
-    keep = list(range(0, 1 + C_OMD)) + list(range(1 + C_WHEELS, 1 + C_WHEELS + n_wheels))
+    """The CSV columns of an engine output (t, then the command row): t, p, v, a, q_WC, Omega, wheel speeds."""
+    keep = [0, *(1 + i for i in COMMAND_ROW.indices(COMMAND_CSV_FIELDS, n_wheels))]
     return out[:, keep]
 
 
@@ -132,6 +135,6 @@ def write_commands_csv(path: str | Path, chunks: Iterable[np.ndarray], n_wheels:
 
 
 def write_vehicle_csv(path: str | Path, rec: VehicleRecording, euler: np.ndarray) -> None:
-    header = "t,fx,fy,fz,p,q,r,phi,theta,psi\n"
+    header = ",".join((*REQUIRED, *ATTITUDE)) + "\n"
     data = np.column_stack([rec.t, rec.f_B, rec.w_B, euler])
     atomic_write_text(Path(path), [header, *(",".join(f"{v:.10g}" for v in row) + "\n" for row in data)])
