@@ -11,6 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from atlas_cueing.config import RingGeometry
+from atlas_cueing.frames import rotation_matrix
 from atlas_cueing.kinematics import (
     SingularGeometryError,
     WheelGeometry,
@@ -195,10 +196,19 @@ def test_mecanum_45_deg_needs_sqrt2_more_wheel_speed_than_omni_along_the_rim():
 
 
 def test_inverse_does_not_depend_on_sphere_orientation_only_on_omega_in_W():
-    g = ring(0.7, -0.7)
-    J1 = g.G.copy()
-    # Same design constants -> same map, whatever attitude the sphere is in.
-    np.testing.assert_array_equal(ring(0.7, -0.7).G, J1)
+    """Wheel speeds worked out from the sphere's own (body) frame, for random attitudes, are
+    the G Omega of the design constants: the surface point at contact k, p = Q^T R_k in
+    body axes, moves at v = Q (Q^T Omega x p) in W; wheel k turns at e_k . v / (r_k sin g_k)."""
+    g = ring(0.7, -0.7, roller=60.0)
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        q = rng.normal(size=4)
+        Q = rotation_matrix(q / np.linalg.norm(q))  # any attitude of the sphere
+        Omega = rng.normal(size=3)
+        w_body = Q.T @ Omega
+        v_W = np.array([Q @ np.cross(w_body, Q.T @ R) for R in g.R])
+        expected = np.sum(g.e * v_W, axis=1) / (g.r * np.sin(g.gamma))
+        np.testing.assert_allclose(wheel_speeds(g, Omega), expected, rtol=1e-12, atol=1e-12)
 
 
 @settings(max_examples=100, deadline=None)
