@@ -115,9 +115,12 @@ def test_evaluate_writes_metrics_and_plots_for_all_modes(tmp_path: Path):
         assert set(mode["specific_force"]["x"]) == {"rmse", "correlation", "false_cue_fraction", "delay_s"}
         for ax in mode["workspace"].values():
             assert 0 <= ax["peak_position_fraction"] <= 1
-    # the attitude mode reproduces the yaw rate the pilot perceives far better than the
-    # washout of the classical mode does
-    assert m["unlimited"]["angular_velocity"]["yaw"]["rmse"] < m["classical"]["angular_velocity"]["yaw"]["rmse"]
+    # the attitude mode (the sphere follows the vehicle 1:1) reproduces the yaw rate the pilot
+    # perceives far better than the washout of the classical mode does; so does the unlimited
+    # mode, which follows yaw about the vertical 1:1
+    yaw_rmse = {k: v["angular_velocity"]["yaw"]["rmse"] for k, v in m.items()}
+    assert yaw_rmse["attitude"] < 0.5 * yaw_rmse["classical"], yaw_rmse
+    assert yaw_rmse["unlimited"] < yaw_rmse["classical"], yaw_rmse
     for mode in ("classical", "unlimited", "attitude"):
         assert (tmp_path / "ev" / f"{mode}.png").read_bytes()[:4] == b"\x89PNG"
 
