@@ -75,11 +75,12 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
     ref = stream(cfg, recording_of(states), pushed_by_tick=pushed, n_ticks=len(live))
     np.testing.assert_allclose(motion_rows(live), ref[:, 1:], rtol=0, atol=1e-9)
     # the drives got those commands through the drive-side check unchanged
-    by_seq = {c.header.seq: c for c in live}
+    # (an actuator command carries the control time t_s of its motion command unchanged, so
+    # the pair is found by t_s: a float64 passed through bit for bit, a safe dict key)
+    by_t = {c.t_s: c for c in live}
     n_checked = 0
     for a in act:
-        c = next((m for m in live if m.t_s == a.t_s), None) if a.t_s not in by_seq else None
-        c = c or next((m for m in live if abs(m.t_s - a.t_s) < 1e-12), None)
+        c = by_t.get(a.t_s)
         if c is None:
             continue
         np.testing.assert_array_equal(a.axis_pos, c.p)
