@@ -1,6 +1,7 @@
 """What the pilot perceives, in the vehicle and in the cockpit, and how close they are.
 
-Vestibular models (parameters in ``perception:`` of the config, defaults from CUEING.md):
+Vestibular models (parameters in ``perception:`` of the config; the defaults and where they
+come from: ``docs/cueing.md``, "Judging the cue"):
 
 * semicircular canals, per axis: w_hat/w = (1/tS) s^2 / ((s + 1/tA)(s + 1/tL)(s + 1/tS)),
   tL = 6.1 / 5.3 / 10.2 s (roll / pitch / yaw), tS = 0.1 s, tA = 30 s;

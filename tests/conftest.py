@@ -32,7 +32,7 @@ def compiled_code_cache():
 
 @pytest.fixture
 def paper45_yaml(tmp_path: Path) -> Path:
-    """The KINEMATICS.md reference case: R1X = cos 45, R1Z = -sin 45, r_z = 0.1 m."""
+    """The 45 deg reference case of docs/kinematics.md: R1X = cos 45, R1Z = -sin 45, r_z = 0.1 m."""
     p = tmp_path / "p45.yaml"
     p.write_text(
         "geometry:\n  ring:\n    beta_deg: [0, 120, 240]\n"
