@@ -148,45 +148,56 @@ class _Codec:
     def __init__(self, table: Layout, kind: str) -> None:
         self.table, self.kind = table, kind
         self.body = struct.Struct(table.struct_format())
-        self.slots: list[tuple[str, int, int]] = []  # (name, index in the unpacked tuple, count)
-        self.floats: list[int] = []  # indices of the float64 values (checked finite)
+        self.plan: list[tuple[str, int]] = []  # (name, count; 0: a scalar) of each fixed field, in wire order
+        self.getters: list[tuple[str, int | slice]] = []  # where each attribute is in the unpacked tuple
+        self.n_index: int | None = None  # where the wheel count is in the unpacked tuple
+        floats: list[int] = []
         i = 0
         for f in table.fixed:
             c = 1 if f.type == "char" else (f.count or 0)
-            self.slots.append((f.name, i, c))
+            self.plan.append((f.name, 0 if c == 1 else c))
+            if f.name == "n":
+                self.n_index = i
+            if f.name not in _DERIVED:
+                self.getters.append((f.name, i if c == 1 else slice(i, i + c)))
             if f.type == "f64":
-                self.floats.extend(range(i, i + c))
+                floats.extend(range(i, i + c))
             i += c
-        self.n_index = next((j for name, j, _ in self.slots if name == "n"), None)
+        # the float64 values (checked finite) as contiguous slices of the unpacked tuple
+        self.float_slices: list[slice] = []
+        for j in floats:
+            last = self.float_slices[-1] if self.float_slices else None
+            if last is not None and last.stop == j:
+                self.float_slices[-1] = slice(last.start, j + 1)
+            else:
+                self.float_slices.append(slice(j, j + 1))
         self.tail = [f.name for f in table.tail]
-        self.attrs = [name for name, _, _ in self.slots if name not in _DERIVED] + self.tail
+        self.attrs = [name for name, _ in self.getters] + self.tail
         self.csv = csv_fields(table)
 
     def size(self, n: int = 0) -> int:
         return HEADER.size + self.body.size + 8 * len(self.tail) * n
 
     def encode(self, msg: Any) -> bytes:
-        n = len(getattr(msg, self.tail[0])) if self.tail else 0
+        tail = [getattr(msg, name) for name in self.tail]
+        n = len(tail[0]) if tail else 0
         vals: list[Any] = []
-        for name, _, c in self.slots:
+        for name, c in self.plan:
             if name == "n":
                 vals.append(n)
             elif name == "reserved":
                 vals.append(0)
-            elif c == 1:
-                vals.append(getattr(msg, name))
-            else:
+            elif c:
                 v = getattr(msg, name)
                 if len(v) != c:
                     raise ValueError(f"{self.kind}: {name} has {len(v)} elements, expected {c}")
                 vals.extend(v)
-        tail: list[float] = []
-        for name in self.tail:
-            v = getattr(msg, name)
-            if len(v) != n:
-                raise ValueError(f"{self.kind}: {' and '.join(self.tail)} differ in length")
-            tail.extend(v)
-        return self.body.pack(*vals) + struct.pack(f"<{len(tail)}d", *tail)
+            else:
+                vals.append(getattr(msg, name))
+        if any(len(v) != n for v in tail):
+            raise ValueError(f"{self.kind}: {' and '.join(self.tail)} differ in length")
+        w = [x for v in tail for x in v]
+        return self.body.pack(*vals) + struct.pack(f"<{len(w)}d", *w)
 
     def decode(self, buf: bytes) -> dict[str, Any]:
         b = self.body.unpack_from(buf, HEADER.size)
@@ -198,11 +209,9 @@ class _Codec:
         elif len(buf) != self.size():
             raise DecodeError(f"{self.kind} is {self.size()} bytes, got {len(buf)}")
         w = struct.unpack_from(f"<{len(self.tail) * n}d", buf, HEADER.size + self.body.size)
-        _finite(self.kind, [b[i] for i in self.floats] + list(w))
-        out: dict[str, Any] = {}
-        for name, i, c in self.slots:
-            if name not in _DERIVED:
-                out[name] = b[i] if c == 1 else b[i:i + c]
+        if not (all(all(map(math.isfinite, b[s])) for s in self.float_slices) and all(map(math.isfinite, w))):
+            _finite(self.kind, [x for s in self.float_slices for x in b[s]] + list(w))
+        out = {name: b[g] for name, g in self.getters}
         for k, name in enumerate(self.tail):
             out[name] = w[k * n:(k + 1) * n]
         return out
