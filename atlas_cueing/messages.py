@@ -372,6 +372,10 @@ class MotionCommand:
         r = row.tolist()
         return cls(header, source_seq, source_stamp_ns, t_s, flags=flags, **_split_row(r))
 
+    def to_row(self) -> np.ndarray:
+        """The engine command row this command carries (inverse of :meth:`from_row`)."""
+        return command_row(**{f.name: getattr(self, f.name) for f in COMMAND_ROW.fields})
+
     def fields(self) -> list[str]:
         return _MOTION.fields(len(self.wheels))
 

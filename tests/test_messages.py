@@ -164,6 +164,7 @@ def test_motion_command_row_is_the_washout_command_row():
     assert m.Omega_dot == tuple(row[washout.C_OMD:washout.C_OMD + 3])
     back = command_row(p=m.p, v=m.v, a=m.a, q_WC=m.q_WC, Omega=m.Omega, Omega_dot=m.Omega_dot, wheels=m.wheels)
     np.testing.assert_array_equal(back, row)
+    np.testing.assert_array_equal(m.to_row(), row)
 
 
 def test_docs_offset_tables_are_the_tables():

@@ -38,7 +38,7 @@ def recording_of(states: list[VehicleState]) -> VehicleRecording:
 
 
 def motion_rows(cmds: list[MotionCommand]) -> np.ndarray:
-    return np.array([[*c.p, *c.v, *c.a, *c.q_WC, *c.Omega, *c.Omega_dot, *c.wheels] for c in cmds])
+    return np.array([c.to_row() for c in cmds])
 
 
 def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, pid):
