@@ -18,6 +18,7 @@ only follow every fixed field, and each tail field holds ``n`` elements.
 
 from __future__ import annotations
 
+import builtins
 import itertools
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
@@ -72,7 +73,7 @@ class Field:
             return [f"{col}{k + 1}" for k in range(n)]
         if self.count == 1 or self.type == "char":
             return [col]
-        return [f"{col}{s}" for s in self.suffixes]
+        return [f"{col}{s}" for s in (self.suffixes or [str(k) for k in range(self.count)])]
 
 
 class Layout:
@@ -126,15 +127,17 @@ class Layout:
         for f in self.fields:
             if f.variable:
                 self._offset[f.name] = self.size  # a tail starts after the fixed part
-        # byte offsets (wire messages): fixed fields packed in offset order, no padding
+        # byte offsets (wire messages): fixed fields packed in table order, no padding (only
+        # for tables without explicit offsets)
+        self.nbytes: int | None = None
         if all(f.at is None for f in self.fields):
-            b = 0
+            nb = 0
             for f in self.fields:
                 if f.variable:
                     break
-                self._byte[f.name] = b
-                b += (f.count or 0) * f.itemsize
-            self.nbytes = b
+                self._byte[f.name] = nb
+                nb += (f.count or 0) * f.itemsize
+            self.nbytes = nb
         for group, names in self.groups.items():
             self._check_group(group, names)
 
@@ -173,7 +176,7 @@ class Layout:
             return slice(self.offset(name), None)
         return slice(self.offset(name), self.offset(name) + (f.count or 0))
 
-    def span(self, group: str) -> slice:
+    def span(self, group: str) -> builtins.slice:
         """The slice covering a contiguous group (checked when the layout was built)."""
         names = self.groups[group]
         return slice(self.offset(names[0]), self.offset(names[-1]) + (self[names[-1]].count or 0))
@@ -200,6 +203,8 @@ class Layout:
         return out
 
     def byte_offset(self, name: str) -> int:
+        if name not in self._byte:
+            self._fail(f"no byte offset for {name!r} (a variable field, or a table with explicit offsets)")
         return self._byte[name]
 
     def struct_format(self) -> str:

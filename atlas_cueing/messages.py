@@ -497,6 +497,7 @@ DOC_END = "<!-- END generated -->"
 
 def _md_table(table: Layout, base: int) -> list[str]:
     lines = ["| offset | type | field |", "|---|---|---|"]
+    assert table.nbytes is not None
     fixed_end = base + table.nbytes
     for f in table.fields:
         if f.variable:

@@ -16,6 +16,8 @@ def test_offsets_follow_the_table_and_names_come_with_suffixes():
     assert t.columns(2) == ["qw", "qx", "qy", "qz", "x", "y", "z", "k", "w1", "w2"]
     assert t.indices(["k", "w"], n=2) == [7, 8, 9]
     assert t.struct_format() == "<4d3dd"
+    assert t.byte_offset("k") == 56 and t.nbytes == 64
+    assert Layout("u", [Field("dc", 3)]).columns() == ["dc0", "dc1", "dc2"]
 
 
 def test_an_overlap_is_refused():
