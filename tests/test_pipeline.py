@@ -46,7 +46,7 @@ def recording_of(states: list[VehicleState]) -> VehicleRecording:
 
 
 def motion_rows(cmds: list[MotionCommand]) -> np.ndarray:
-    return np.array([[*c.p, *c.v, *c.a, *c.q_WC, *c.Omega, *c.Omega_dot, *c.wheels] for c in cmds])
+    return np.array([c.to_row() for c in cmds])
 
 
 def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, pid):
@@ -82,11 +82,13 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
     np.testing.assert_allclose(motion_rows(live), ref[:, 1:], rtol=0, atol=1e-9)
     # the drives got those commands through the drive-side check unchanged, but for the few
     # it had to limit (the first ones: the drives start at rest while the turn is already
-    # running), and those it flagged
-    by_t = {round(c.t_s, 9): c for c in live}
+    # running), and those it flagged. An actuator command carries the control time t_s of
+    # its motion command unchanged, so the pair is found by t_s (a float64 passed through
+    # bit for bit, a safe dict key).
+    by_t = {c.t_s: c for c in live}
     n_checked = n_limited = 0
     for a in act:
-        c = by_t.get(round(a.t_s, 9))
+        c = by_t.get(a.t_s)
         if c is None:
             continue
         if a.flags & (F_WHEEL_LIMITED | F_LIMITED):
