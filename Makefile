@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 # Empty: the embedded default, kept (and changed over the API) in the state directory.
 CONFIG ?=
 
-.PHONY: run test lint bench clean
+.PHONY: run test test-fast lint bench clean
 
 $(BIN)/atlas-cueing: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,6 +20,10 @@ run: $(BIN)/atlas-cueing
 
 test: $(BIN)/atlas-cueing
 	$(BIN)/python -m pytest -q
+
+# Everything but the tests that start stage processes (about a minute).
+test-fast: $(BIN)/atlas-cueing
+	$(BIN)/python -m pytest -q -m "not process"
 
 lint: $(BIN)/atlas-cueing
 	$(BIN)/ruff check atlas_cueing atlas_cueing_services tests

@@ -21,6 +21,9 @@ from atlas_cueing_services.api import TOKEN_ENV
 from atlas_cueing_services.runner import free_ports
 from tests.procs import Mesh, make_config, wait_for
 
+#: Real stage processes: the slow tier (`make test`; `make test-fast` leaves it out).
+pytestmark = pytest.mark.process
+
 TOKEN = "live-test-token-0123456789"
 AUTH = {"Authorization": f"Bearer {TOKEN}"}
 DT = 1e-3

@@ -25,6 +25,9 @@ from atlas_cueing.messages import (
 from atlas_cueing.vehicle_io import write_vehicle_csv
 from tests.procs import Collector, Mesh, alive_stages, make_config, wait_for
 
+#: Real stage processes: the slow tier (`make test`; `make test-fast` leaves it out).
+pytestmark = pytest.mark.process
+
 DT = 1e-3
 
 

@@ -12,6 +12,9 @@ from atlas_cueing_services.runner import free_ports
 from tests.procs import Mesh, make_config, wait_for
 from tests.test_api_live import _up
 
+#: Real stage processes: the slow tier (`make test`; `make test-fast` leaves it out).
+pytestmark = pytest.mark.process
+
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync"]

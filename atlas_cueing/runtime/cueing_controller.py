@@ -38,7 +38,7 @@ import numpy as np
 from ..config import PlatformConfig
 from ..engine import CueingEngine, PreparedConfig
 from ..frames import G0
-from ..messages import F_ESTOP, F_STALE_SOURCE, DecodeError, Header, MotionCommand, VehicleState
+from ..messages import F_ESTOP, F_STALE_SOURCE, DecodeError, Header, MotionCommand, VehicleState, command_row
 from ..safety import Limits, PlatformState
 from ..washout import C_OM, C_P, N_STATE, S_A, S_OM, S_P, S_Q, S_V
 from .streams import StreamFollower
@@ -268,7 +268,7 @@ class CueingController:
         s = self.braking
         self.limits.brake(s)
         G = self.limits.G
-        return np.concatenate([s.p, s.v, s.a, s.q, s.Omega, np.zeros(3), G @ s.Omega])
+        return command_row(p=s.p, v=s.v, a=s.a, q_WC=s.q, Omega=s.Omega, Omega_dot=np.zeros(3), wheels=G @ s.Omega)
 
     def _sane(self, row: np.ndarray) -> bool:
         if not np.isfinite(row).all():
