@@ -348,3 +348,18 @@ def test_reanchoring_maps_vehicle_time_onto_the_next_tick():
     tau_next = r.cue.tau
     assert math.isclose(r.cue.last_sample[0] + r.cue.offset, r.cue.last_pushed_t)
     assert r.cue.last_pushed_t <= tau_next + 1 / 120
+
+
+def test_a_forged_small_jump_on_the_real_stream_costs_at_most_a_few_commands():
+    drv = DriveController(default_config(), DRV)
+    t = 0.0
+    for k in range(100):
+        drv.on_command(command(k), t, 0)
+        t += DT
+    assert drv.on_command(command(150, p=(0.5, 0, 0)), t, 0) is not None  # forged, within max_jump
+    taken = []
+    for k in range(100, 120):
+        t += DT
+        taken.append(drv.on_command(command(k), t, 0) is not None)
+    assert taken[:2] == [False, False] and all(taken[2:])
+    assert drv.follower.counters["resync"] == 1

@@ -10,7 +10,9 @@ a ``seq`` counting from 0 (``atlas_cueing.messages``). A consumer follows one st
 * **sequence**: duplicates and old messages are refused; a forward jump of more than
   ``max_jump`` is refused (a forged seq of 2^64 - 1 cannot jam the gate: the real
   producer's next messages are still in sequence); after ``takeover_s`` of silence the
-  followed stream resyncs at whatever seq comes next.
+  followed stream resyncs at whatever seq comes next. A smaller forged jump cannot jam it
+  either: ``RESYNC_RUN`` consecutive messages behind the gate (the real producer, going
+  on in sequence) move the gate back to them.
 * **rate**: a token bucket admits at most ``rate_hz`` a second sustained, ``burst`` at once;
   a flood is refused and counted.
 """
@@ -21,6 +23,9 @@ import collections
 from dataclasses import dataclass, field
 
 from ..messages import Header
+
+#: Consecutive in-sequence messages behind the gate that move it back to them.
+RESYNC_RUN = 3
 
 
 class TokenBucket:
@@ -56,6 +61,8 @@ class StreamFollower:
     gaps: int = 0
     new_streams: int = 0
     counters: collections.Counter = field(default_factory=collections.Counter)
+    _behind_seq: int = -2
+    _behind_run: int = 0
 
     def __post_init__(self) -> None:
         self.bucket = TokenBucket(self.rate_hz, self.burst)
@@ -76,8 +83,16 @@ class StreamFollower:
             self.new_streams += 1
             return True
         if h.seq <= self.last_seq:
-            self.counters["out_of_order"] += 1
-            return False
+            self._behind_run = self._behind_run + 1 if h.seq == self._behind_seq + 1 else 1
+            self._behind_seq = h.seq
+            if self._behind_run < RESYNC_RUN:
+                self.counters["out_of_order"] += 1
+                return False
+            # the producer goes on in sequence behind a seq it never sent: back to it
+            self.counters["resync"] += 1
+            self._behind_run = 0
+            self.last_seq, self.last_seen = h.seq, now
+            return self.bucket.take(now)
         if h.seq > self.last_seq + self.max_jump and not self.silent(now):
             self.counters["seq_jump"] += 1
             return False
@@ -87,4 +102,5 @@ class StreamFollower:
         if h.seq > self.last_seq + 1:
             self.gaps += h.seq - self.last_seq - 1
         self.last_seq, self.last_seen = h.seq, now
+        self._behind_run = 0
         return True

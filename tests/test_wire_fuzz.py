@@ -1,0 +1,100 @@
+"""A fuzz of the wire into the controllers, on a fake clock: whatever arrives (vehicle states
+and motion commands finite or not, extreme, reordered, from forged streams with forged
+sequence numbers, floods, garbage bytes, silences), every actuator command is finite and
+within the limits, and once the attack stops the platform follows the real source again.
+"""
+
+from __future__ import annotations
+
+import struct
+
+import numpy as np
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from atlas_cueing.maneuvers import maneuver
+from atlas_cueing.messages import F_HELD, F_LIMITED, F_WHEEL_LIMITED, Header, MotionCommand, VehicleState
+from tests.test_runtime import CUE, DT, PID, SRC, Rig, check_within_limits
+
+EXTREME = st.one_of(
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.sampled_from([0.0, 1e300, -1e300, 1e9, -1e9, 5e-324, 1.0, -1.0, 9.80665]),
+    st.floats(-100.0, 100.0),
+)
+SEQ = st.one_of(st.integers(0, 2**64 - 1), st.sampled_from([0, 1, 2**64 - 1, 2**63]), st.integers(0, 3000))
+STREAM = st.one_of(st.sampled_from([SRC, CUE, 0xBAD, 0]), st.integers(0, 2**32 - 1))
+
+
+def raw_vehicle_state(stream, seq, t, vals) -> bytes:
+    """A vehicle state packed by hand, so that non-finite values reach the decoder."""
+    ok = VehicleState(Header(PID, stream, seq, 0), 0.0, (0.0, 0.0, -9.8), (0.0, 0.0, 0.0)).encode()
+    head = ok[:40]
+    return head + struct.pack("<d3d3d4d", t, *vals[:3], *vals[3:6], *vals[6:10])
+
+
+def raw_motion_command(stream, seq, vals, flags) -> bytes:
+    c = MotionCommand(Header(PID, stream, seq, 0), 0, 0, 0.0, (0.0,) * 3, (0.0,) * 3, (0.0,) * 3, (1.0, 0.0, 0.0, 0.0),
+                      (0.0,) * 3, (0.0,) * 3, 0, (0.0, 0.0, 0.0)).encode()
+    head = c[:40]
+    body = struct.pack("<Qqd3d3d3d4d3d3dIHH", 0, 0, vals[0], *vals[1:4], *vals[4:7], *vals[7:10], *vals[10:14],
+                       *vals[14:17], *vals[17:20], flags & 0xFFFFFFFF, 3, 0)
+    return head + body + struct.pack("<3d", *vals[20:23])
+
+
+EVENT = st.one_of(
+    st.tuples(st.just("vehicle"), STREAM, SEQ, EXTREME, st.lists(EXTREME, min_size=10, max_size=10)),
+    st.tuples(st.just("command"), STREAM, SEQ, st.lists(EXTREME, min_size=23, max_size=23), st.integers(0, 31)),
+    st.tuples(st.just("garbage"), st.binary(max_size=300)),
+    st.tuples(st.just("silence"), st.integers(1, 120)),
+    st.tuples(st.just("flood"), STREAM, SEQ, st.integers(10, 400)),
+)
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
+@given(st.lists(EVENT, min_size=1, max_size=40), st.integers(0, 3))
+def test_nothing_on_the_wire_takes_the_platform_out_of_its_limits(events, where):
+    r = Rig()
+    rec = maneuver(("coordinated_turn", "aileron_roll", "surge_step", "negative_g")[where], duration_s=20.0)
+    r.fly(rec, t_end=1.5)
+    for ev in events:
+        kind = ev[0]
+        if kind == "vehicle":
+            _, stream, seq, t, vals = ev
+            r.cue.on_payload(raw_vehicle_state(stream, seq, t, vals), r.now)
+        elif kind == "command":
+            _, stream, seq, vals, flags = ev
+            a = r.drv.on_payload(raw_motion_command(stream, seq, vals, flags), r.now, 0)
+            if a is not None:
+                r.out.append(a)
+        elif kind == "garbage":
+            r.cue.on_payload(ev[1], r.now)
+            a = r.drv.on_payload(ev[1], r.now, 0)
+            assert a is None
+        elif kind == "flood":
+            _, stream, seq, n = ev
+            for i in range(n):
+                c = MotionCommand(Header(PID, stream, (seq + i) % 2**64, 0), 0, 0, 0.0, (0.9, -0.9, 0.4), (1, 1, 1),
+                                  (5, 5, 5), (1.0, 0.0, 0.0, 0.0), (3.0, 0.0, 0.0), (0.0,) * 3, 0, (30.0, -30.0, 0.0))
+                a = r.drv.on_command(c, r.now, 0)
+                if a is not None:
+                    r.out.append(a)
+        else:
+            for _ in range(ev[1]):
+                r.step()
+        r.step()  # the real source and cueing go on between the attacker's messages
+    # the attack is over: the real source flies on
+    r.fly(rec, t_end=2.5)
+    rows = r.actuators()
+    check_within_limits(r.cfg, rows)
+    assert r.cue.follower.stream_id == SRC and r.drv.follower.stream_id == CUE
+    last = r.out[-500:]
+    assert not any(a.flags & F_HELD for a in last)
+    # the drives follow cueing's commands again: exactly where they did not have to limit
+    # them (the manoeuvres themselves have steps of angular acceleration the drives smooth)
+    m = {c.t_s: c for c in r.motion[-600:]}
+    tail = [a for a in last[-200:] if a.t_s in m]
+    assert len(tail) > 150
+    exact = [a for a in tail if not a.flags & (F_WHEEL_LIMITED | F_LIMITED)]
+    assert all(abs(a.wheel_speed[0] - m[a.t_s].wheels[0]) < 1e-9 for a in exact)
+    assert max(abs(a.wheel_speed[0] - m[a.t_s].wheels[0]) for a in tail) < 0.05
+    assert r.now > 2.5 + 1.5 - DT
