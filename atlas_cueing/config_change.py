@@ -2,8 +2,9 @@
 
 The configuration store (PUT, PATCH, rollback over the API) and every running stage
 (taking a section published by the api stage) call :func:`with_section`: the whole
-config is validated by the one pydantic model, then for fitness to drive the machine
-(:func:`drivable_problems`). A refused change raises :class:`ChangeRefusedError` with
+config is validated by the one pydantic model, then against the machine envelope
+(:func:`atlas_cueing.envelope.envelope_problems`; paths and API host too when the envelope
+is bound to an install), then for fitness to drive the machine (:func:`drivable_problems`). A refused change raises :class:`ChangeRefusedError` with
 the field and the reason, and nothing changes anywhere.
 """
 
@@ -14,6 +15,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from .config import SECTIONS, PlatformConfig
+from .envelope import MachineEnvelope, confinement_problems, envelope_problems, process_envelope
 from .kinematics import analyse, geometry_from_config
 from .washout import design
 
@@ -58,8 +60,16 @@ def drivable_problems(cfg: PlatformConfig) -> list[tuple[str, str]]:
     return out
 
 
-def validated(data: Any) -> PlatformConfig:
-    """A whole config from decoded JSON/YAML, valid and fit to drive, or 422."""
+def _refuse(problems: list[tuple[str, str]]) -> None:
+    if problems:
+        raise ChangeRefusedError(422, [{"field": f, "reason": r} for f, r in problems])
+
+
+def validated(data: Any, envelope: MachineEnvelope | None = None) -> PlatformConfig:
+    """A whole config from decoded JSON/YAML, valid, inside ``envelope`` and fit to drive,
+    or 422 naming every field and reason. ``envelope`` None: this process's envelope
+    (:func:`atlas_cueing.envelope.process_envelope`, the embedded default unless a stage
+    was started with another)."""
     if not isinstance(data, dict):
         why = f"expected an object, got {type(data).__name__}"
         raise ChangeRefusedError(422, [{"field": "(top level)", "reason": why}])
@@ -69,17 +79,19 @@ def validated(data: Any) -> PlatformConfig:
         raise ChangeRefusedError(422, [{"field": ".".join(str(x) for x in e["loc"]) or "(top level)",
                                         "reason": e["msg"].removeprefix("Value error, ")}
                                        for e in err.errors()]) from None
-    problems = drivable_problems(cfg)
-    if problems:
-        raise ChangeRefusedError(422, [{"field": f, "reason": r} for f, r in problems])
+    env = process_envelope() if envelope is None else envelope
+    _refuse(envelope_problems(cfg, env) + confinement_problems(cfg, env))
+    _refuse(drivable_problems(cfg))
     return cfg
 
 
-def with_section(cfg: PlatformConfig, section: str, value: Any, patch: bool = False) -> PlatformConfig:
+def with_section(cfg: PlatformConfig, section: str, value: Any, patch: bool = False,
+                 envelope: MachineEnvelope | None = None) -> PlatformConfig:
     """``cfg`` with one section replaced (``patch``: merged, RFC 7396), validated whole.
 
     Raises :class:`ChangeRefusedError`: 404 for an unknown section, 422 (field and reason)
-    for a value that is invalid or unfit to drive, or that would change the platform id.
+    for a value that is invalid, beyond ``envelope`` (None: as in :func:`validated`) or unfit
+    to drive.
     """
     if section not in SECTIONS:
         raise ChangeRefusedError(404, f"unknown section {section!r}; sections are: {', '.join(SECTIONS)}")
@@ -87,5 +99,4 @@ def with_section(cfg: PlatformConfig, section: str, value: Any, patch: bool = Fa
         raise ChangeRefusedError(422, [{"field": section, "reason": f"expected an object, got {type(value).__name__}"}])
     data = cfg.model_dump(mode="json")
     data[section] = merge_patch(data.get(section) or {}, value) if patch else value
-    new = validated(data)
-    return new
+    return validated(data, envelope)

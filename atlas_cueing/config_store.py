@@ -3,7 +3,9 @@
 The store holds the current :class:`PlatformConfig` and its revision. A change (PUT or
 PATCH of a section, a rollback) is validated whole, by the same pydantic model as the
 CLI, and for fitness to drive the machine (:func:`config.drivable_problems`); a refused
-change leaves everything as it was. An accepted one is written
+change leaves everything as it was. Every config, the file loaded at start included, must lie
+in the store's machine envelope (:mod:`atlas_cueing.envelope`), bound to the state
+directory and the config file's directory for its paths. An accepted one is written
 
 1. to the config file it was loaded from, then
 2. to ``<state>/revisions/<n>.yaml``,
@@ -27,6 +29,7 @@ import yaml
 from .atomic import atomic_write_text
 from .config import PlatformConfig
 from .config_change import ChangeRefusedError, merge_patch, validated, with_section
+from .envelope import MachineEnvelope, check_config, default_envelope
 
 __all__ = ["ChangeRefusedError", "ConfigStore", "Revision", "merge_patch", "to_yaml"]
 
@@ -46,14 +49,19 @@ class Revision:
 class ConfigStore:
     """Thread-safe; every public method takes the lock."""
 
-    def __init__(self, config_path: Path, state_dir: Path) -> None:
+    def __init__(self, config_path: Path, state_dir: Path, envelope: MachineEnvelope | None = None) -> None:
+        """``envelope``: the install's (None: the embedded default); not yet bound to an
+        install, it is bound to ``state_dir`` and the config file's directory. A config file
+        beyond it raises :class:`atlas_cueing.config.ConfigError` naming the field."""
         self.path = Path(config_path)
+        env = default_envelope() if envelope is None else envelope
+        self.envelope = env if env.roots is not None else env.confined(state_dir, self.path.parent)
         self.rev_dir = Path(state_dir) / "revisions"
         self.rev_dir.mkdir(parents=True, exist_ok=True)
         self.lock = threading.RLock()
         from .config import load_config
 
-        current = load_config(self.path)
+        current = check_config(load_config(self.path), self.envelope, str(self.path))
         revs = self._revision_numbers()
         self.revision = revs[-1] if revs else 0
         if not revs or (self.rev_dir / f"{self.revision}.yaml").read_text() != to_yaml(current):
@@ -85,11 +93,17 @@ class ConfigStore:
             return [{"revision": n, "time_s": notes.get(n, (None, ""))[0], "change": notes.get(n, (None, ""))[1]}
                     for n in self._revision_numbers()]
 
-    def get_revision(self, n: int) -> PlatformConfig:
+    def revision_data(self, n: int) -> Any:
+        """The decoded YAML of revision ``n`` (404 when there is none)."""
+        if not 0 < n < 10**12:
+            raise ChangeRefusedError(404, f"no revision {n}")
         p = self.rev_dir / f"{n}.yaml"
         if not p.exists():
             raise ChangeRefusedError(404, f"no revision {n}")
-        return PlatformConfig.model_validate(yaml.safe_load(p.read_text()))
+        return yaml.safe_load(p.read_text())
+
+    def get_revision(self, n: int) -> PlatformConfig:
+        return PlatformConfig.model_validate(self.revision_data(n))
 
     # -- changes ---------------------------------------------------------------------------
 
@@ -99,7 +113,7 @@ class ConfigStore:
 
     def candidate(self, data: Any) -> PlatformConfig:
         """Validate a whole config as if it were loaded, and for driving the machine."""
-        cfg = validated(data)
+        cfg = validated(data, self.envelope)
         if cfg.platform_id != self.current.platform_id:
             raise ChangeRefusedError(422, [{"field": "platform_id",
                                             "reason": "the platform id cannot change while running"}])
@@ -108,7 +122,7 @@ class ConfigStore:
     def propose(self, section: str, body: Any, patch: bool) -> PlatformConfig:
         """The config a PUT (patch=False) or PATCH of ``section`` would give; nothing changes."""
         with self.lock:
-            return with_section(self.current, section, body, patch)
+            return with_section(self.current, section, body, patch, self.envelope)
 
     def accept(self, cfg: PlatformConfig, change: str, expected: int | None = None) -> int:
         """Make ``cfg`` the current revision (file first, then history); returns its number."""
@@ -131,6 +145,6 @@ class ConfigStore:
     def rollback(self, n: int, expected: int | None) -> int:
         with self.lock:
             self.check_revision(expected)
-            cfg = self.candidate(self.get_revision(n).model_dump(mode="json"))
+            cfg = self.candidate(self.revision_data(n))
             return self.accept(cfg, f"rollback to {n}", expected)
 

@@ -17,9 +17,10 @@ def test_default_yaml_is_the_embedded_default():
     assert load_config(DEFAULT_CONFIG) == default_config()
 
 
-@pytest.mark.parametrize("path", sorted((ROOT / "configs").rglob("*.yaml")), ids=lambda p: p.name)
+@pytest.mark.parametrize("path", sorted(p for p in (ROOT / "configs").rglob("*.yaml") if p.name != "envelope.yaml"),
+                         ids=lambda p: p.name)
 def test_every_shipped_config_is_valid(path: Path):
-    load_config(path)
+    load_config(path)  # configs/envelope.yaml is the machine envelope: tests/test_envelope.py
 
 
 def base() -> dict:
