@@ -4,8 +4,9 @@ The configuration store (PUT, PATCH, rollback over the API) and every running st
 (taking a section published by the api stage) call :func:`with_section`: the whole
 config is validated by the one pydantic model, then against the machine envelope
 (:func:`atlas_cueing.envelope.envelope_problems`; paths and API host too when the envelope
-is bound to an install), then for fitness to drive the machine (:func:`drivable_problems`). A refused change raises :class:`ChangeRefusedError` with
-the field and the reason, and nothing changes anywhere.
+is bound to an install), then for fitness to drive the machine (:func:`drivable_problems`).
+A refused change raises :class:`ChangeRefusedError` with the field and the reason, and
+nothing changes anywhere.
 """
 
 from __future__ import annotations

@@ -8,6 +8,7 @@ from pathlib import Path
 import uvicorn
 
 from atlas_cueing.config_store import ConfigStore
+from atlas_cueing.envelope import MachineEnvelope
 
 from .api import Bus, create_app, resolve_token
 from .stage import Stage
@@ -17,9 +18,10 @@ class ApiStage(Stage):
     name = "api"
     follows_api = False
 
-    def __init__(self, cfg, config_path: Path, state_dir: Path, port: int | None = None, **kw) -> None:
+    def __init__(self, cfg, config_path: Path, state_dir: Path, port: int | None = None,
+                 envelope: MachineEnvelope | None = None, **kw) -> None:
         super().__init__(cfg, **kw)
-        self.store = ConfigStore(config_path, state_dir)
+        self.store = ConfigStore(config_path, state_dir, envelope=envelope)
         self.cfg = self.store.current
         self.config_revision = self.store.revision
         self.api_token = resolve_token(self.cfg, state_dir)

@@ -22,9 +22,34 @@ def _cfg(args: argparse.Namespace):
     return load_cli_config(args.config)
 
 
+def _envelope(args: argparse.Namespace, state: Path):
+    """The install's machine envelope (``--envelope``, $ATLAS_CUEING_ENVELOPE,
+    ``<state>/envelope.yaml``, the embedded default), ``--allow-remote-api`` applied; made
+    this process's envelope, so that every live change a stage takes is checked against it."""
+    from atlas_cueing.envelope import envelope_path, resolve_envelope, set_process_envelope
+
+    env = resolve_envelope(args.envelope, state)
+    if args.allow_remote_api:
+        env = env.model_copy(update={"allow_remote_api": True})
+    set_process_envelope(env)
+    return env, envelope_path(args.envelope, state)
+
+
+def _checked(cfg, env, config_path: Path | None, state: Path):
+    """``cfg`` if it lies in the envelope with its paths and host confined; else ConfigError (exit 2)."""
+    from atlas_cueing.envelope import check_config
+
+    where = config_path.parent if config_path is not None else None
+    return check_config(cfg, env.confined(state, where), str(config_path or "the embedded default config"))
+
+
 def cmd_serve(args: argparse.Namespace) -> int:
     _setup_logging(args.stage)
-    cfg = _cfg(args)
+    from .runner import default_state_dir
+
+    state = Path(args.state_dir) if args.state_dir else default_state_dir()
+    env, _ = _envelope(args, state)
+    cfg = _checked(_cfg(args), env, Path(args.config) if args.config else None, state)
     if args.source_file:
         cfg = cfg.model_copy(update={"source": cfg.source.model_copy(update={"kind": "replay",
                                                                              "replay_file": args.source_file})})
@@ -48,14 +73,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
         stage = KinematicsStage(cfg, **kw)
     else:
         from .api_stage import ApiStage
-        from .runner import default_state_dir
 
         if not args.config:
             from atlas_cueing.cli_common import UsageError
 
             raise UsageError("serve api: needs --config FILE (the file it persists accepted revisions to)")
-        stage = ApiStage(cfg, Path(args.config), Path(args.state_dir) if args.state_dir else default_state_dir(),
-                         port=args.api_port, **kw)
+        stage = ApiStage(cfg, Path(args.config), state, port=args.api_port, envelope=env, **kw)
     if args.duration is not None:
         import threading
 
@@ -82,12 +105,19 @@ def cmd_run(args: argparse.Namespace) -> int:
             from atlas_cueing.config import DEFAULT_CONFIG_PATH
 
             shutil.copyfile(DEFAULT_CONFIG_PATH, config_path)
-    cfg = load_config(config_path)
+    from atlas_cueing.envelope import ENVELOPE_ENV
+
+    env, env_path = _envelope(args, state)
+    cfg = _checked(load_config(config_path), env, config_path, state)
     token = resolve_token(cfg, state)
     os.environ[TOKEN_ENV] = token  # for the api child only
+    os.environ[ENVELOPE_ENV] = str(env_path.resolve())  # every child checks against the same envelope
     port = cfg.api.port if args.api_port is None else args.api_port
+    remote = ["--allow-remote-api"] if args.allow_remote_api else []
+    extra = {st: list(remote) for st in STAGES}
+    extra["api"] += ["--api-port", str(port)]
     sup = Supervisor(cfg, config_path, state, record_dir=Path(args.record) if args.record else None,
-                     extra_args={"api": ["--api-port", str(port)]})
+                     extra_args=extra)
     print(f"atlas-cueing: platform {cfg.platform_id}, stages {', '.join(sup.children)}; zenoh {sup.endpoint}; "
           f"API http://{cfg.api.host}:{port}; config {config_path}; state in {state}", flush=True)
     return sup.run(args.duration)
@@ -105,6 +135,14 @@ def cmd_echo(args: argparse.Namespace) -> int:
     cfg = _cfg(args)
     return run_echo(cfg.zenoh, args.key_expr, args.count, args.json, listen=args.zenoh_listen or None,
                     connect=args.zenoh_connect or None, timeout_s=args.timeout)
+
+
+def _envelope_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--envelope", default=None, metavar="FILE",
+                   help="the machine envelope (default: $ATLAS_CUEING_ENVELOPE, else <state-dir>/envelope.yaml, "
+                        "else the embedded default); every config is refused beyond it")
+    p.add_argument("--allow-remote-api", action="store_true",
+                   help="let api.host be other than loopback (the API itself can never allow this)")
 
 
 def _zenoh_args(p: argparse.ArgumentParser) -> None:
@@ -128,6 +166,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     s.add_argument("--source-file", default=None, help="source: replay this vehicle CSV instead of JSBSim")
     s.add_argument("--fast", action="store_true", help="source: as fast as possible instead of real time")
     s.add_argument("--api-port", type=int, default=None, help="api: port (overrides api.port)")
+    _envelope_args(s)
     _zenoh_args(s)
     s.set_defaults(func=cmd_serve)
 
@@ -137,6 +176,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--record", default=None, metavar="DIR", help="write each stream to a CSV in DIR")
     r.add_argument("--state-dir", default=None)
     r.add_argument("--api-port", type=int, default=None, help="port of the configuration API (default api.port)")
+    _envelope_args(r)
     r.set_defaults(func=cmd_run)
 
     ro = sub.add_parser("router", help="a zenoh router (zenoh's own router mode), for setups across hosts")
