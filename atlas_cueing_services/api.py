@@ -4,11 +4,15 @@ Routes (a contract): ``GET /api/v1/config``; ``GET``, ``PUT``, ``PATCH
 /api/v1/config/{section}``; ``POST /api/v1/config/validate``; ``GET
 /api/v1/config/history``; ``POST /api/v1/config/rollback/{revision}``; ``GET
 /api/v1/kinematics``; ``GET /api/v1/status``; ``POST /api/v1/safety/estop`` and
-``/release``; ``GET /healthz``; a status page at ``/``.
+``/release``; ``GET /api/v1/envelope``; ``GET /healthz``; a status page at ``/``.
+
+No request gets a 500: every error is a 4xx with an :class:`ErrorBody`, and OpenAPI lists
+every status code each route returns.
 
 Every write needs ``Authorization: Bearer <token>`` (401 without, 403 with a wrong one).
-Changes are validated whole by the same pydantic models as the CLI (422 names the field
-and the reason; nothing changes anywhere), guarded by ETag / If-Match (412 when stale),
+Changes are validated whole by the same pydantic models as the CLI and against the machine
+envelope (422 names the field and the reason; nothing changes anywhere; the envelope itself
+is read-only, ``GET /api/v1/envelope``), guarded by ETag / If-Match (412 when stale),
 persisted atomically (``atlas_cueing.config_store``), then published on
 ``atlas/<id>/config/<section>`` for the running stages; the config and the e-stop state
 are also zenoh queryables, so a stage that starts later gets the current ones.
@@ -26,8 +30,11 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import zenoh
-from fastapi import Body, Depends, FastAPI, Header, HTTPException
+from fastapi import Body, Depends, FastAPI, Header, HTTPException, Request
+from fastapi.concurrency import run_in_threadpool
+from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse
+from pydantic import BaseModel
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from atlas_cueing import keys
@@ -155,7 +162,11 @@ class Bus:
 
 
 class BodyLimit:
-    """Refuse request bodies over ``limit`` bytes with 413, declared or streamed."""
+    """Refuse request bodies over ``limit`` bytes with 413, declared or streamed (chunked).
+
+    The body is read here, up to the limit, before the app sees it (then replayed to it):
+    an over-long stream is refused before any route runs, so no body parser can turn the
+    refusal into a 400."""
 
     def __init__(self, app: ASGIApp, limit: int) -> None:
         self.app, self.limit = app, limit
@@ -165,36 +176,73 @@ class BodyLimit:
             await self.app(scope, receive, send)
             return
         declared = dict(scope.get("headers") or []).get(b"content-length")
-        if declared is not None and declared.isdigit() and int(declared) > self.limit:
-            await self._refuse(send)
+        if declared is not None and (not declared.isdigit() or len(declared) > 15 or int(declared) > self.limit):
+            await self._refuse(send, 413 if declared.isdigit() else 400)
             return
+        messages: list[Message] = []
         seen = 0
-        refused = False
-
-        async def counting_receive() -> Message:
-            nonlocal seen, refused
+        while True:
             msg = await receive()
-            if msg["type"] == "http.request":
-                seen += len(msg.get("body", b""))
-                if seen > self.limit:
-                    refused = True
-                    raise _TooLargeError
-            return msg
+            messages.append(msg)
+            if msg["type"] != "http.request":
+                break  # http.disconnect: pass it on
+            seen += len(msg.get("body", b""))
+            if seen > self.limit:
+                await self._refuse(send, 413)
+                return
+            if not msg.get("more_body", False):
+                break
 
-        try:
-            await self.app(scope, counting_receive, send)
-        except _TooLargeError:
-            await self._refuse(send)
+        async def replay() -> Message:
+            return messages.pop(0) if messages else await receive()
 
-    async def _refuse(self, send: Send) -> None:
-        body = json.dumps({"detail": f"request body larger than {self.limit} bytes"}).encode()
-        await send({"type": "http.response.start", "status": 413,
-                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]})
+        await self.app(scope, replay, send)
+
+    async def _refuse(self, send: Send, status: int) -> None:
+        detail = (f"request body larger than {self.limit} bytes" if status == 413
+                  else "Content-Length is not a number of bytes")
+        body = json.dumps({"detail": detail}).encode()
+        await send({"type": "http.response.start", "status": status,
+                    "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
+                                (b"connection", b"close")]})
         await send({"type": "http.response.body", "body": body})
 
 
-class _TooLargeError(Exception):
-    pass
+class FieldProblem(BaseModel):
+    field: str
+    reason: str
+
+
+class ErrorBody(BaseModel):
+    """Every error response: a message, or (422) the fields refused and why."""
+
+    detail: str | list[FieldProblem]
+
+
+_WHY = {400: "bad header (If-Match not a revision ETag)", 401: "no or malformed 'Authorization: Bearer <token>'",
+        403: "wrong token", 404: "unknown section or revision", 412: "If-Match names a revision that is not current",
+        413: "request body larger than api.max_body_bytes",
+        422: "refused: the fields and the reasons (invalid, beyond the machine envelope, unfit to drive)"}
+
+
+def errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """The OpenAPI ``responses`` of a route's error codes, each with :class:`ErrorBody`."""
+    return {c: {"model": ErrorBody, "description": _WHY[c]} for c in codes}
+
+
+def _field_problems(err: RequestValidationError) -> list[dict[str, str]]:
+    out = []
+    for e in err.errors():
+        loc = ".".join(str(x) for x in e.get("loc", ())) or "(request)"
+        msg = str(e.get("msg", "invalid")).removeprefix("Value error, ")
+        ctx = e.get("ctx") or {}
+        if e.get("type") == "json_invalid" and "error" in ctx:
+            msg = f"{msg}: {ctx['error']}"
+        out.append({"field": loc, "reason": msg})
+    return out
+
+
+_MAX_REVISION_DIGITS = 12
 
 
 def parse_if_match(value: str | None) -> int | None:
@@ -202,13 +250,50 @@ def parse_if_match(value: str | None) -> int | None:
     if value is None or value.strip() == "*":
         return None
     v = value.strip().removeprefix("W/").strip('"')
-    if not v.isdigit():
-        raise HTTPException(400, f"If-Match {value!r} is not a revision ETag such as \"7\"")
+    if not (v.isascii() and v.isdigit()) or len(v) > _MAX_REVISION_DIGITS:
+        shown = value if len(value) <= 40 else value[:40] + "..."
+        raise HTTPException(400, f"If-Match {shown!r} is not a revision ETag such as \"7\"")
     return int(v)
 
 
 def etag(revision: int) -> dict[str, str]:
     return {"ETag": f'"{revision}"'}
+
+
+def _estop_reason(body: bytes, content_type: str) -> str:
+    """The reason of an e-stop request, if one can be read from whatever body it has:
+    JSON ``{"reason": ...}``, a form ``reason=...``, else "operator"."""
+    reason: Any = None
+    text = body.decode("utf-8", "replace").strip()
+    if text:
+        try:
+            data = json.loads(text)
+        except ValueError:
+            data = None
+        if isinstance(data, dict):
+            reason = data.get("reason")
+        elif data is None and ("form" in content_type or "=" in text):
+            from urllib.parse import parse_qs
+
+            try:
+                reason = (parse_qs(text, max_num_fields=20).get("reason") or [None])[0]
+            except ValueError:
+                reason = None
+    if reason is None or isinstance(reason, dict | list):
+        return "operator"
+    return (str(reason).strip() or "operator")[:200]
+
+
+ESTOP_BODY: dict[str, Any] = {
+    "requestBody": {
+        "required": False,
+        "description": "Optional, and never a reason to refuse: any authorised POST engages the e-stop. "
+                       "The reason is taken from JSON {\"reason\": \"...\"} or a form field reason=... when readable.",
+        "content": {"application/json": {"schema": {}},
+                    "application/x-www-form-urlencoded": {"schema": {"type": "object",
+                                                                     "properties": {"reason": {"type": "string"}}}}},
+    }
+}
 
 
 def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
@@ -220,12 +305,18 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
             raise HTTPException(401, "this write needs 'Authorization: Bearer <token>'",
                                 headers={"WWW-Authenticate": "Bearer"})
         scheme, _, given = authorization.partition(" ")
-        if scheme.lower() != "bearer" or not given:
+        if scheme.lower() != "bearer" or not given.strip():
             raise HTTPException(401, "Authorization must be 'Bearer <token>'", headers={"WWW-Authenticate": "Bearer"})
-        if not secrets.compare_digest(given.strip().encode(), token.encode()):
+        if not secrets.compare_digest(given.strip().encode("utf-8", "surrogateescape"), token.encode()):
             raise HTTPException(403, "wrong token")
 
     auth = [Depends(require_token)]
+
+    @app.exception_handler(RequestValidationError)
+    async def invalid_request(_request: Request, err: RequestValidationError) -> JSONResponse:
+        # The same shape as every other 422 (ErrorBody); the input is never echoed (it may
+        # hold NaN or megabytes).
+        return JSONResponse({"detail": _field_problems(err)}, status_code=422)
 
     def refused(err: ChangeRefusedError) -> JSONResponse:
         return JSONResponse({"detail": err.detail}, status_code=err.status, headers=etag(store.revision))
@@ -240,21 +331,29 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
             body.update(section=section, value=new.model_dump(mode="json")[section])
         return JSONResponse(body, headers=etag(revision))
 
+    envelope = store.envelope.model_dump(mode="json")
+
     @app.get("/healthz")
     def healthz() -> dict:
         return {"ok": True, "revision": store.revision, "estop": bus.estop["estop"]}
 
     @app.get("/api/v1/config")
     def get_config() -> JSONResponse:
+        """The whole config and its revision; ``envelope``: the machine envelope (read-only)."""
         with store.lock:
-            return JSONResponse({"revision": store.revision, "config": store.current.model_dump(mode="json")},
-                                headers=etag(store.revision))
+            return JSONResponse({"revision": store.revision, "config": store.current.model_dump(mode="json"),
+                                 "envelope": envelope}, headers=etag(store.revision))
+
+    @app.get("/api/v1/envelope")
+    def get_envelope() -> dict:
+        """The machine envelope every config is checked against; fixed at install, never writable here."""
+        return envelope
 
     @app.get("/api/v1/config/history")
     def history() -> dict:
         return {"revision": store.revision, "history": store.history()}
 
-    @app.post("/api/v1/config/validate")
+    @app.post("/api/v1/config/validate", responses=errors(404, 413, 422))
     def validate(body: Annotated[Any, Body()]) -> JSONResponse:
         """Dry run: ``{"section": s, "value": {...}, "patch": false}`` or ``{"config": {...}}``."""
         try:
@@ -269,7 +368,8 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
             return refused(err)
         return JSONResponse({"valid": True, "revision": store.revision, "config": cfg.model_dump(mode="json")})
 
-    @app.post("/api/v1/config/rollback/{revision}", dependencies=auth)
+    @app.post("/api/v1/config/rollback/{revision}", dependencies=auth,
+              responses=errors(400, 401, 403, 404, 412, 413, 422))
     def rollback(revision: int, if_match: Annotated[str | None, Header()] = None) -> JSONResponse:
         with store.lock:
             old = store.current
@@ -279,10 +379,10 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
                 return refused(err)
             return change_response(n, None, old)
 
-    @app.get("/api/v1/config/{section}")
+    @app.get("/api/v1/config/{section}", responses=errors(404))
     def get_section(section: str) -> JSONResponse:
         if section not in SECTIONS:
-            raise HTTPException(404, f"unknown section {section!r}; sections are: {', '.join(SECTIONS)}")
+            raise HTTPException(404, f"unknown section {section[:40]!r}; sections are: {', '.join(SECTIONS)}")
         with store.lock:
             return JSONResponse({"revision": store.revision, "section": section,
                                  "value": store.current.model_dump(mode="json")[section]},
@@ -297,12 +397,14 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
                 return refused(err)
             return change_response(n, section, old)
 
-    @app.put("/api/v1/config/{section}", dependencies=auth)
+    write_errors = errors(400, 401, 403, 404, 412, 413, 422)
+
+    @app.put("/api/v1/config/{section}", dependencies=auth, responses=write_errors)
     def put_section(section: str, body: Annotated[Any, Body()],
                     if_match: Annotated[str | None, Header()] = None) -> JSONResponse:
         return write(section, body, False, if_match)
 
-    @app.patch("/api/v1/config/{section}", dependencies=auth)
+    @app.patch("/api/v1/config/{section}", dependencies=auth, responses=write_errors)
     def patch_section(section: str, body: Annotated[Any, Body()],
                       if_match: Annotated[str | None, Header()] = None) -> JSONResponse:
         return write(section, body, True, if_match)
@@ -316,13 +418,15 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
         return {"platform_id": store.current.platform_id, "revision": store.revision, "safety": bus.estop,
                 "stages": finite_or_none(bus.stages())}
 
-    @app.post("/api/v1/safety/estop", dependencies=auth)
-    def estop(body: Annotated[dict | None, Body()] = None) -> dict:
-        reason = str((body or {}).get("reason", "operator"))[:200]
+    @app.post("/api/v1/safety/estop", dependencies=auth, responses=errors(401, 403, 413), openapi_extra=ESTOP_BODY)
+    async def estop(request: Request) -> dict:
+        """Engage the e-stop. Whatever the body (none, JSON, a form, garbage), an authorised
+        POST engages it; the reason is optional."""
+        reason = _estop_reason(await request.body(), request.headers.get("content-type", ""))
         log.warning("E-STOP engaged over the API: %s", reason)
-        return bus.set_estop(True, reason)
+        return await run_in_threadpool(bus.set_estop, True, reason)
 
-    @app.post("/api/v1/safety/release", dependencies=auth)
+    @app.post("/api/v1/safety/release", dependencies=auth, responses=errors(401, 403, 413))
     def release() -> dict:
         log.warning("E-STOP released over the API")
         return bus.set_estop(False, "")
