@@ -34,6 +34,7 @@ from fastapi import Body, Depends, FastAPI, Header, HTTPException, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
@@ -243,6 +244,8 @@ def _field_problems(err: RequestValidationError) -> list[dict[str, str]]:
 
 
 _MAX_REVISION_DIGITS = 12
+#: The bearer token every write needs (an OpenAPI security scheme; refusals are ours: 401 / 403).
+BEARER = HTTPBearer(auto_error=False, description="the API token (docs/api.md); every write needs it")
 
 
 def parse_if_match(value: str | None) -> int | None:
@@ -300,14 +303,12 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
     app = FastAPI(title="atlas-cueing configuration API", version="1",
                   description="Live configuration of an Atlas motion platform (see services/api.py).")
 
-    def require_token(authorization: Annotated[str | None, Header()] = None) -> None:
-        if not authorization:
+    def require_token(creds: Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)]) -> None:
+        if creds is None or not creds.credentials.strip():
             raise HTTPException(401, "this write needs 'Authorization: Bearer <token>'",
                                 headers={"WWW-Authenticate": "Bearer"})
-        scheme, _, given = authorization.partition(" ")
-        if scheme.lower() != "bearer" or not given.strip():
-            raise HTTPException(401, "Authorization must be 'Bearer <token>'", headers={"WWW-Authenticate": "Bearer"})
-        if not secrets.compare_digest(given.strip().encode("utf-8", "surrogateescape"), token.encode()):
+        given = creds.credentials.strip().encode("utf-8", "surrogateescape")
+        if not secrets.compare_digest(given, token.encode()):
             raise HTTPException(403, "wrong token")
 
     auth = [Depends(require_token)]
@@ -379,7 +380,7 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
                 return refused(err)
             return change_response(n, None, old)
 
-    @app.get("/api/v1/config/{section}", responses=errors(404))
+    @app.get("/api/v1/config/{section}", responses=errors(404, 422))
     def get_section(section: str) -> JSONResponse:
         if section not in SECTIONS:
             raise HTTPException(404, f"unknown section {section[:40]!r}; sections are: {', '.join(SECTIONS)}")
