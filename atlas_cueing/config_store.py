@@ -138,8 +138,7 @@ class ConfigStore:
 
     def apply(self, section: str, body: Any, patch: bool, expected: int | None) -> int:
         with self.lock:
-            self.check_revision(expected)
-            cfg = self.propose(section, body, patch)
+            cfg = self.propose(section, body, patch)  # an invalid change is 422 whatever its If-Match
             return self.accept(cfg, f"{'PATCH' if patch else 'PUT'} {section}", expected)
 
     def rollback(self, n: int, expected: int | None) -> int:

@@ -31,11 +31,15 @@ from typing import Annotated, Any
 
 import zenoh
 from fastapi import Body, Depends, FastAPI, Header, HTTPException, Request
+from fastapi import Path as FastApiPath
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel
+from starlette.convertors import Convertor, register_url_convertor
+from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from atlas_cueing import keys
@@ -220,7 +224,8 @@ class ErrorBody(BaseModel):
     detail: str | list[FieldProblem]
 
 
-_WHY = {400: "bad header (If-Match not a revision ETag)", 401: "no or malformed 'Authorization: Bearer <token>'",
+_WHY = {400: "an If-Match that is not a revision ETag, or a body that cannot be decoded (not UTF-8 JSON)",
+        401: "no or malformed 'Authorization: Bearer <token>'",
         403: "wrong token", 404: "unknown section or revision", 412: "If-Match names a revision that is not current",
         413: "request body larger than api.max_body_bytes",
         422: "refused: the fields and the reasons (invalid, beyond the machine envelope, unfit to drive)"}
@@ -244,6 +249,37 @@ def _field_problems(err: RequestValidationError) -> list[dict[str, str]]:
 
 
 _MAX_REVISION_DIGITS = 12
+#: What an If-Match may be (documented in OpenAPI; anything else is 400).
+IF_MATCH_PATTERN = r'^\s*(\*|(W/)?"?[0-9]{1,12}"?)\s*$'
+class SectionConvertor(Convertor):
+    """``{section:atlas_section}``: only a config section's name matches, so that
+    ``PUT /api/v1/config/history`` is a 405, not a write to a section called "history"."""
+
+    regex = "|".join(SECTIONS)
+
+    def convert(self, value: str) -> str:
+        return value
+
+    def to_string(self, value: str) -> str:
+        return value
+
+
+register_url_convertor("atlas_section", SectionConvertor())
+SECTION_PATH = "/api/v1/config/{section:atlas_section}"
+Section = Annotated[str, FastApiPath(description="a config section; unknown: 404",
+                                     json_schema_extra={"enum": list(SECTIONS)})]
+IfMatch = Annotated[str, Header(description='the revision ETag the write is based on, e.g. "7"; 412 if stale',
+                                       json_schema_extra={"pattern": IF_MATCH_PATTERN})]
+#: Section bodies are JSON objects; which objects are a valid, drivable config in the machine
+#: envelope is decided by the validators (422 with the fields and the reasons).
+VALIDATE_BODY: dict[str, Any] = {"requestBody": {"required": True, "content": {"application/json": {"schema": {
+    "oneOf": [{"type": "object", "required": ["section", "value"], "additionalProperties": False,
+               "properties": {"section": {"type": "string", "enum": list(SECTIONS)}, "value": {"type": "object"},
+                              "patch": {"type": "boolean"}}},
+              {"type": "object", "required": ["config"], "additionalProperties": False,
+               "properties": {"config": {"type": "object"}}}]}}}}}
+OBJECT_BODY: dict[str, Any] = {"requestBody": {"required": True, "content": {"application/json": {
+    "schema": {"type": "object", "description": "a section (PUT), a merge patch of one (PATCH) or a dry run"}}}}}
 #: The bearer token every write needs (an OpenAPI security scheme; refusals are ours: 401 / 403).
 BEARER = HTTPBearer(auto_error=False, description="the API token (docs/api.md); every write needs it")
 
@@ -319,6 +355,23 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
         # hold NaN or megabytes).
         return JSONResponse({"detail": _field_problems(err)}, status_code=422)
 
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, err: StarletteHTTPException) -> JSONResponse:
+        headers = dict(err.headers or {})
+        detail = err.detail
+        if err.status_code == 404 and request.url.path.startswith("/api/v1/config/") and not any(
+                r.matches(request.scope)[0] != Match.NONE for r in app.router.routes):
+            section = request.url.path.removeprefix("/api/v1/config/")[:40]
+            detail = f"unknown section {section!r}; sections are: {', '.join(SECTIONS)}"
+        if err.status_code == 405:  # Allow: every method of every route of this path, not the first one's
+            methods: set[str] = set()
+            for route in app.router.routes:
+                match, _ = route.matches(request.scope)
+                if match != Match.NONE:
+                    methods |= getattr(route, "methods", None) or set()
+            headers["Allow"] = ", ".join(sorted(methods))
+        return JSONResponse({"detail": detail}, status_code=err.status_code, headers=headers)
+
     def refused(err: ChangeRefusedError) -> JSONResponse:
         return JSONResponse({"detail": err.detail}, status_code=err.status, headers=etag(store.revision))
 
@@ -354,14 +407,16 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
     def history() -> dict:
         return {"revision": store.revision, "history": store.history()}
 
-    @app.post("/api/v1/config/validate", responses=errors(404, 413, 422))
+    @app.post("/api/v1/config/validate", responses=errors(400, 404, 413, 422), openapi_extra=VALIDATE_BODY)
     def validate(body: Annotated[Any, Body()]) -> JSONResponse:
         """Dry run: ``{"section": s, "value": {...}, "patch": false}`` or ``{"config": {...}}``."""
         try:
-            if isinstance(body, dict) and "config" in body:
+            keys_ = set(body) if isinstance(body, dict) else set()
+            if keys_ == {"config"}:
                 cfg = store.candidate(body["config"])
-            elif isinstance(body, dict) and "section" in body and "value" in body:
-                cfg = store.propose(str(body["section"]), body["value"], bool(body.get("patch", False)))
+            elif {"section", "value"} <= keys_ <= {"section", "value", "patch"} and isinstance(body["section"], str) \
+                    and isinstance(body.get("patch", False), bool):
+                cfg = store.propose(body["section"], body["value"], body.get("patch", False))
             else:
                 raise ChangeRefusedError(422, [{"field": "(body)", "reason":
                                                 "expected {'section', 'value'[, 'patch']} or {'config'}"}])
@@ -371,7 +426,7 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
 
     @app.post("/api/v1/config/rollback/{revision}", dependencies=auth,
               responses=errors(400, 401, 403, 404, 412, 413, 422))
-    def rollback(revision: int, if_match: Annotated[str | None, Header()] = None) -> JSONResponse:
+    def rollback(revision: int, if_match: IfMatch = None) -> JSONResponse:  # type: ignore[assignment]
         with store.lock:
             old = store.current
             try:
@@ -380,8 +435,8 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
                 return refused(err)
             return change_response(n, None, old)
 
-    @app.get("/api/v1/config/{section}", responses=errors(404, 422))
-    def get_section(section: str) -> JSONResponse:
+    @app.get(SECTION_PATH, responses=errors(404, 422))
+    def get_section(section: Section) -> JSONResponse:
         if section not in SECTIONS:
             raise HTTPException(404, f"unknown section {section[:40]!r}; sections are: {', '.join(SECTIONS)}")
         with store.lock:
@@ -400,14 +455,14 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
 
     write_errors = errors(400, 401, 403, 404, 412, 413, 422)
 
-    @app.put("/api/v1/config/{section}", dependencies=auth, responses=write_errors)
-    def put_section(section: str, body: Annotated[Any, Body()],
-                    if_match: Annotated[str | None, Header()] = None) -> JSONResponse:
+    @app.put(SECTION_PATH, dependencies=auth, responses=write_errors, openapi_extra=OBJECT_BODY)
+    def put_section(section: Section, body: Annotated[Any, Body()],
+                    if_match: IfMatch = None) -> JSONResponse:  # type: ignore[assignment]
         return write(section, body, False, if_match)
 
-    @app.patch("/api/v1/config/{section}", dependencies=auth, responses=write_errors)
-    def patch_section(section: str, body: Annotated[Any, Body()],
-                      if_match: Annotated[str | None, Header()] = None) -> JSONResponse:
+    @app.patch(SECTION_PATH, dependencies=auth, responses=write_errors, openapi_extra=OBJECT_BODY)
+    def patch_section(section: Section, body: Annotated[Any, Body()],
+                    if_match: IfMatch = None) -> JSONResponse:  # type: ignore[assignment]
         return write(section, body, True, if_match)
 
     @app.get("/api/v1/kinematics")

@@ -298,7 +298,7 @@ def test_openapi_lists_every_status_with_the_error_schema(api):
         ("put", "/api/v1/config/{section}"): {"200", "400", "401", "403", "404", "412", "413", "422"},
         ("patch", "/api/v1/config/{section}"): {"200", "400", "401", "403", "404", "412", "413", "422"},
         ("post", "/api/v1/config/rollback/{revision}"): {"200", "400", "401", "403", "404", "412", "413", "422"},
-        ("post", "/api/v1/config/validate"): {"200", "404", "413", "422"},
+        ("post", "/api/v1/config/validate"): {"200", "400", "404", "413", "422"},
         ("get", "/api/v1/config/{section}"): {"200", "404", "422"},
         ("post", "/api/v1/safety/estop"): {"200", "401", "403", "413"},
         ("post", "/api/v1/safety/release"): {"200", "401", "403", "413"},

@@ -1,0 +1,61 @@
+"""schemathesis against the live OpenAPI of the API (issue 9): every check passes.
+
+The app is the real one (a config store in a temporary directory, a zenoh session on
+loopback) served by uvicorn on a free 127.0.0.1 port in this process; ``st run --checks
+all`` runs against it in one subprocess, bounded (30 examples an operation, fixed seed), so
+every request goes through a real HTTP server, header bytes and chunked bodies included.
+Configuration (why 412 and 422 can answer schema-valid data): tests/schemathesis.toml.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.test_api import TOKEN, Api
+
+ST_CONFIG = Path(__file__).with_name("schemathesis.toml")
+
+
+@pytest.fixture
+def served(tmp_path: Path):
+    import uvicorn
+
+    from atlas_cueing_services.runner import free_ports
+
+    api = Api(tmp_path)
+    port = free_ports(1)[0]
+    server = uvicorn.Server(uvicorn.Config(api.client.app, host="127.0.0.1", port=port, log_level="warning",
+                                           access_log=False))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    deadline = time.monotonic() + 20
+    while not server.started and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert server.started, "uvicorn did not start"
+    yield api, f"http://127.0.0.1:{port}"
+    server.should_exit = True
+    thread.join(10)
+    api.close()
+
+
+def test_schemathesis_all_checks_pass_against_the_live_openapi(served):
+    pytest.importorskip("schemathesis")
+    api, url = served
+    st = [sys.executable, "-c", "import sys; from schemathesis.cli import schemathesis; sys.exit(schemathesis())"]
+    cmd = [*st, "--config-file", str(ST_CONFIG), "run", f"{url}/openapi.json", "--checks", "all",
+           "--max-examples", "30", "--seed", "1", "--header", f"Authorization: Bearer {TOKEN}", "--no-color",
+           "--request-timeout", "10"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
+    out = r.stdout + r.stderr
+    assert r.returncode == 0, out[-8000:]
+    assert "No issues found" in out, out[-8000:]
+    # the API still answers, with a config inside the envelope
+    assert api.client.get("/healthz").status_code == 200
+    assert api.client.post("/api/v1/config/validate", json={"config": api.store.current.model_dump(mode="json")}
+                           ).status_code == 200
