@@ -59,3 +59,34 @@ def test_schemathesis_all_checks_pass_against_the_live_openapi(served):
     assert api.client.get("/healthz").status_code == 200
     assert api.client.post("/api/v1/config/validate", json={"config": api.store.current.model_dump(mode="json")}
                            ).status_code == 200
+
+
+def test_the_documented_curl_examples_work_as_written(served):
+    """docs/api.md's example, line by line, with curl against the real server (the old
+    e-stop line, ``-d`` with no content type, got 422 and did not engage)."""
+    import json
+    import os
+    import shutil
+
+    if shutil.which("curl") is None:
+        pytest.skip("no curl")
+    api, url = served
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "api.md").read_text()
+    example = doc.split("## Example", 1)[1].split("```sh", 1)[1].split("```", 1)[0]
+    lines = [ln.split("  #")[0].strip() for ln in example.replace("\\\n", " ").splitlines()]
+    lines = [ln for ln in lines if ln.startswith("curl")]
+    assert any("safety/estop" in ln and "-d" in ln and "Content-Type" not in ln for ln in lines)
+    env = {**os.environ, "TOKEN": TOKEN}
+    for ln in lines:
+        line = ln.replace("localhost:8000", url.removeprefix("http://")) + " -w '\\n%{http_code}'"
+        r = subprocess.run(["bash", "-c", line], capture_output=True, text=True, env=env, timeout=30)
+        body, _, code = r.stdout.rpartition("\n")
+        assert code == "200", (ln, code, body)
+        got = json.loads(body)
+        if "safety/estop" in ln:
+            assert got["estop"] is True, (ln, got)
+            assert got["reason"] == ("door open" if "door open" in ln else "operator")
+            assert api.client.get("/healthz").json()["estop"] is True
+        if "safety/release" in ln:
+            assert got["estop"] is False
+    assert api.store.current.cueing.tilt.gain == 0.8  # the PATCH with If-Match "1" went through
