@@ -315,7 +315,8 @@ def _estop_reason(body: bytes, content_type: str) -> str:
             from urllib.parse import parse_qs
 
             try:
-                reason = (parse_qs(text, max_num_fields=20).get("reason") or [None])[0]
+                values = parse_qs(text, max_num_fields=20).get("reason")
+                reason = values[0] if values else None
             except ValueError:
                 reason = None
     if reason is None or isinstance(reason, dict | list):
@@ -337,7 +338,9 @@ ESTOP_BODY: dict[str, Any] = {
 
 def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
     app = FastAPI(title="atlas-cueing configuration API", version="1",
-                  description="Live configuration of an Atlas motion platform (see services/api.py).")
+                  description="Live configuration of an Atlas motion platform (docs/api.md). Any request "
+                              "with a body over api.max_body_bytes is refused with 413.",
+                  responses=errors(413))
 
     def require_token(creds: Annotated[HTTPAuthorizationCredentials | None, Depends(BEARER)]) -> None:
         if creds is None or not creds.credentials.strip():

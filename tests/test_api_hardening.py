@@ -299,10 +299,10 @@ def test_openapi_lists_every_status_with_the_error_schema(api):
         ("patch", "/api/v1/config/{section}"): {"200", "400", "401", "403", "404", "412", "413", "422"},
         ("post", "/api/v1/config/rollback/{revision}"): {"200", "400", "401", "403", "404", "412", "413", "422"},
         ("post", "/api/v1/config/validate"): {"200", "400", "404", "413", "422"},
-        ("get", "/api/v1/config/{section}"): {"200", "404", "422"},
+        ("get", "/api/v1/config/{section}"): {"200", "404", "413", "422"},
         ("post", "/api/v1/safety/estop"): {"200", "401", "403", "413"},
         ("post", "/api/v1/safety/release"): {"200", "401", "403", "413"},
-        ("get", "/api/v1/envelope"): {"200"},
+        ("get", "/api/v1/envelope"): {"200", "413"},
     }
     for (method, path), codes in expect.items():
         got = spec["paths"][path][method]["responses"]
