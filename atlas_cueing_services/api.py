@@ -321,7 +321,8 @@ def _estop_reason(body: bytes, content_type: str) -> str:
                 reason = None
     if reason is None or isinstance(reason, dict | list):
         return "operator"
-    return (str(reason).strip() or "operator")[:200]
+    text = "".join(ch for ch in str(reason)[:200] if ch.isprintable()).strip()  # one log line, no escapes
+    return text or "operator"
 
 
 ESTOP_BODY: dict[str, Any] = {

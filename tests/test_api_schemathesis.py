@@ -9,6 +9,7 @@ Configuration (why 412 and 422 can answer schema-valid data): tests/schemathesis
 
 from __future__ import annotations
 
+import re
 import subprocess
 import sys
 import threading
@@ -54,7 +55,10 @@ def test_schemathesis_all_checks_pass_against_the_live_openapi(served):
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
     out = r.stdout + r.stderr
     assert r.returncode == 0, out[-8000:]
-    assert "No issues found" in out, out[-8000:]
+    summary = out.rsplit("SUMMARY", 1)[-1]
+    # Warnings may remain and are not failures: most generated configs are (rightly) refused
+    # by /validate, and the status page at / is HTML.
+    assert "Failures:" not in summary and re.search(r"(\d+) generated, \1 passed", summary), summary
     # the API still answers, with a config inside the envelope
     assert api.client.get("/healthz").status_code == 200
     assert api.client.post("/api/v1/config/validate", json={"config": api.store.current.model_dump(mode="json")}
