@@ -45,14 +45,14 @@ def served(tmp_path: Path):
     api.close()
 
 
-def test_schemathesis_all_checks_pass_against_the_live_openapi(served):
+def test_schemathesis_all_checks_pass_against_the_live_openapi(served, tmp_path):
     pytest.importorskip("schemathesis")
     api, url = served
     st = [sys.executable, "-c", "import sys; from schemathesis.cli import schemathesis; sys.exit(schemathesis())"]
     cmd = [*st, "--config-file", str(ST_CONFIG), "run", f"{url}/openapi.json", "--checks", "all",
            "--max-examples", "30", "--seed", "1", "--header", f"Authorization: Bearer {TOKEN}", "--no-color",
            "--request-timeout", "10"]
-    r = subprocess.run(cmd, capture_output=True, text=True, timeout=180)
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=180, cwd=tmp_path)  # its cache stays there
     out = r.stdout + r.stderr
     assert r.returncode == 0, out[-8000:]
     summary = out.rsplit("SUMMARY", 1)[-1]
