@@ -11,8 +11,9 @@ the bound.
 Besides the physical limits the envelope holds the install's policy for the config's paths
 and the API host (:func:`confinement_problems`): ``api.token_file`` and
 ``source.replay_file`` must resolve (symlinks and ``..`` followed) inside the state
-directory, the directory of the config file, the package's data, the repository's
-``configs/`` or one of the envelope's ``data_dirs``; an ``api.host`` other than loopback
+directory, the directory of the config file, the user data directory
+(``$XDG_DATA_HOME/atlas-cueing``), the package's data, the repository's ``configs/`` or one
+of the envelope's ``data_dirs``; an ``api.host`` other than loopback
 needs ``allow_remote_api: true`` in the envelope file (or ``--allow-remote-api`` on the
 command line), which the API cannot set.
 """
@@ -157,13 +158,20 @@ class MachineEnvelope(_Model):
         built-in data directories; ``allow_remote_api`` as given on the command line."""
         env = self.model_copy(update={"allow_remote_api": True}) if allow_remote_api else self.model_copy()
         roots = [Path(d) for d in dirs if d is not None] + [Path(d) for d in self.data_dirs]
-        roots += [d for d in BUILTIN_DATA_DIRS if d.is_dir()]
+        roots += [d for d in BUILTIN_DATA_DIRS if d.is_dir()] + [user_data_dir()]
         env._roots = tuple(_resolve(r) for r in roots if not _is_system_dir(_resolve(r)))
         return env
 
     @property
     def roots(self) -> tuple[Path, ...] | None:
+        """The directories paths are confined to; None for an envelope not bound to an install."""
         return self._roots
+
+
+def user_data_dir() -> Path:
+    """``$XDG_DATA_HOME/atlas-cueing`` (default ``~/.local/share/atlas-cueing``): where an
+    operator keeps vehicle recordings to replay and token files."""
+    return Path(os.environ.get("XDG_DATA_HOME") or Path.home() / ".local" / "share") / "atlas-cueing"
 
 
 # -- which config fields are numbers -----------------------------------------------------------

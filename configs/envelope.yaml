@@ -14,7 +14,8 @@
 # this set here (or `--allow-remote-api` on the command line). The API itself cannot set it.
 allow_remote_api: false
 
-# Absolute directories, besides the state directory, the config file's directory, the
+# Absolute directories, besides the state directory, the config file's directory, the user
+# data directory ($XDG_DATA_HOME/atlas-cueing, default ~/.local/share/atlas-cueing), the
 # package data and the repository's configs/, where api.token_file and source.replay_file
 # may live (symlinks and .. are resolved first; system directories are refused).
 data_dirs: []

@@ -258,3 +258,11 @@ def test_run_exits_2_as_a_user_sees_it(tmp_path):
     r = run_cli("run", "--config", str(p), "--state-dir", str(tmp_path / "state"), "--duration", "1")
     assert r.returncode == 2, r.stdout + r.stderr
     assert "gantry.limits.velocity_m_s[1]: 1e+09 exceeds the machine envelope 1.5 m/s" in r.stderr
+
+
+def test_the_user_data_directory_is_a_root(tmp_path, monkeypatch):
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "share"))
+    cfg = cfg_with(source__replay_file=str(tmp_path / "share" / "atlas-cueing" / "flight.csv"))
+    assert confinement_problems(cfg, default_envelope().confined(tmp_path / "state")) == []
+    cfg = cfg_with(source__replay_file=str(tmp_path / "share" / "other" / "flight.csv"))
+    assert confinement_problems(cfg, default_envelope().confined(tmp_path / "state")) != []
