@@ -74,8 +74,8 @@ def bench_pipeline(cfg: PlatformConfig, duration_s: float = 30.0, rate_hz: float
          "--zenoh-listen", eps[0], *connect_args("--zenoh-connect", eps, eps[0])],
         [sys.executable, "-m", "atlas_cueing_services", "serve", "cueing", "--config", str(cfg_path),
          "--zenoh-listen", eps[1], *connect_args("--zenoh-connect", eps, eps[1])],
-        [sys.executable, "-m", "services.bench_pipeline", "pong", "--config", str(cfg_path), "--listen", eps[2],
-         *connect_args("--connect", eps, eps[2])],
+        [sys.executable, "-m", "atlas_cueing_services.bench_pipeline", "pong", "--config", str(cfg_path),
+         "--listen", eps[2], *connect_args("--connect", eps, eps[2])],
     ]
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     procs = [subprocess.Popen(c, stdin=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env) for c in cmds]
