@@ -191,18 +191,31 @@ class PerceptionConfig(_Model):
 
 
 class ZenohConfig(_Model):
-    """How a stage joins the Zenoh network. Default: peer mode on loopback, multicast
-    scouting off (works on a machine with no network), connecting to a router or peer on
-    tcp/127.0.0.1:7447. ``atlas-cueing run`` overrides listen/connect per stage with a
-    full mesh on free loopback ports."""
+    """How the platform meets the Zenoh network.
+
+    ``listen``: the platform's one well-known endpoint. ``atlas-cueing run`` listens there
+    (its public face, default ``tcp/127.0.0.1:7447``, zenoh's usual port) besides the full
+    mesh on free loopback ports that links its own stages. A second ``run`` on the machine
+    is refused with the port named; change it with ``--zenoh-listen`` or this key.
+    Single stages (``serve``), ``echo`` and outside programs do not listen unless told
+    (``--zenoh-listen``): they ``connect`` there (default ``tcp/127.0.0.1:7447``).
+
+    ``low_latency``: zenoh's ``transport/unicast/lowlatency`` (with qos off). Off by
+    default: a session opened with zenoh's default config (a drive controller in zenoh-c,
+    a simulator plugin) cannot keep up with a low-latency transport, and every session of
+    one network must agree on it (docs/connect.md has the measurements). Turn it on only
+    when every program on the network turns it on too."""
 
     mode: Literal["peer", "client"] = "peer"
-    listen: list[str] = Field(default_factory=list)
+    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     connect: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"])
     multicast_scouting: bool = False
-    #: transport/unicast/lowlatency + qos off: ~60 us a hop on loopback instead of ~110.
-    #: Every session of a network must agree on it.
-    low_latency: bool = True
+    low_latency: bool = False
+    #: zenoh's send queue of the real-time priority (``transport/link/tx/queue/size/real_time``),
+    #: in batches (each express message is one): how long a sending thread may stall before
+    #: messages are dropped. zenoh's default is 2 (2 ms at 1 kHz on a busy 2-core machine);
+    #: a local setting, the other sessions need not agree.
+    tx_queue_batches: int = Field(default=16, ge=1, le=1024)
 
     @model_validator(mode="after")
     def _endpoints(self) -> ZenohConfig:
@@ -213,9 +226,15 @@ class ZenohConfig(_Model):
 
 
 class SourceConfig(_Model):
-    """The vehicle source stage."""
+    """The vehicle source.
 
-    kind: Literal["jsbsim", "replay"] = "jsbsim"
+    ``jsbsim``: JSBSim in process, flown by a scripted pilot; ``replay``: a vehicle CSV,
+    looped; ``flightgear``: FGNetFDM packets (FlightGear ``--native-fdm``, or standalone
+    JSBSim's FLIGHTGEAR output) received on ``udp_listen`` (docs/flightgear.md);
+    ``external``: ``run`` starts no source stage, an outside program publishes
+    ``atlas/<id>/vehicle/state`` (``atlas_cueing_services.publisher``)."""
+
+    kind: Literal["jsbsim", "replay", "flightgear", "external"] = "jsbsim"
     aircraft: str = Field(default="c172x", pattern=r"^[A-Za-z0-9_\-]+$")
     sim_hz: float = Field(default=120.0, ge=10, le=2000)
     #: Initial conditions of the JSBSim aircraft
@@ -225,6 +244,15 @@ class SourceConfig(_Model):
     #: replay source: the vehicle CSV to play, looped
     replay_file: str | None = None
     realtime: bool = True
+    #: flightgear source: the UDP address HOST:PORT the FGNetFDM packets come to
+    udp_listen: str = Field(default="127.0.0.1:5500", pattern=r"^[^\s:]+:\d{1,5}$")
+
+    @model_validator(mode="after")
+    def _udp_port(self) -> SourceConfig:
+        port = int(self.udp_listen.rsplit(":", 1)[1])
+        if not 0 < port < 65536:
+            raise ValueError(f"udp_listen {self.udp_listen!r}: port {port} is not in 1..65535")
+        return self
 
 
 class StagesConfig(_Model):

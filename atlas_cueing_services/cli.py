@@ -30,11 +30,22 @@ def cmd_serve(args: argparse.Namespace) -> int:
                                                                              "replay_file": args.source_file})})
     if args.fast:
         cfg = cfg.model_copy(update={"source": cfg.source.model_copy(update={"realtime": False})})
-    kw = {"listen": args.zenoh_listen, "connect": args.zenoh_connect}
+    # A single stage listens only where told: zenoh.listen is the endpoint of `run`, which
+    # this stage connects to (zenoh.connect) like any other client.
+    kw = {"listen": args.zenoh_listen or [], "connect": args.zenoh_connect}
     from .stage import Stage
 
     stage: Stage
-    if args.stage == "source":
+    if args.stage == "source" and cfg.source.kind == "external":
+        from atlas_cueing.cli_common import UsageError
+
+        raise UsageError("serve source: source.kind is 'external': an outside program publishes vehicle/state "
+                         "(atlas_cueing_services.publisher); there is no source stage to serve")
+    if args.stage == "source" and cfg.source.kind == "flightgear":
+        from .fgsource import FlightGearStage
+
+        stage = FlightGearStage(cfg, state_dir=Path(args.state_dir) if args.state_dir else None, **kw)
+    elif args.stage == "source":
         from .source import SourceStage
 
         stage = SourceStage(cfg, state_dir=Path(args.state_dir) if args.state_dir else None, **kw)
@@ -65,10 +76,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 def cmd_run(args: argparse.Namespace) -> int:
     _setup_logging("run")
+    from atlas_cueing.cli_common import UsageError
     from atlas_cueing.config import load_config
 
     from .api import TOKEN_ENV, resolve_token
-    from .runner import Supervisor, default_state_dir
+    from .runner import EndpointBusyError, Supervisor, check_free, default_state_dir
 
     state = Path(args.state_dir) if args.state_dir else default_state_dir()
     state.mkdir(parents=True, exist_ok=True)
@@ -83,13 +95,27 @@ def cmd_run(args: argparse.Namespace) -> int:
 
             shutil.copyfile(DEFAULT_CONFIG_PATH, config_path)
     cfg = load_config(config_path)
+    if args.zenoh_listen:
+        cfg = cfg.model_copy(update={"zenoh": cfg.zenoh.model_validate(
+            {**cfg.zenoh.model_dump(), "listen": args.zenoh_listen})})
+    try:  # before anything starts: a second run on this machine stops here
+        check_free(cfg.zenoh.listen, cfg.source.udp_listen if cfg.source.kind == "flightgear" else None)
+    except EndpointBusyError as err:
+        raise UsageError(str(err)) from None
+    port = cfg.api.port if args.api_port is None else args.api_port
+    public = ", ".join(cfg.zenoh.listen) or "(none: zenoh.listen is empty)"
+    source = {"flightgear": f"flightgear udp {cfg.source.udp_listen}",
+              "external": "external (publish atlas/" + cfg.platform_id + "/vehicle/state)"}.get(
+        cfg.source.kind, cfg.source.kind)
+    print(f"atlas-cueing: platform {cfg.platform_id} on zenoh {public}; source {source}; "
+          f"API http://{cfg.api.host}:{port}; config {config_path}; state in {state}", flush=True)
     token = resolve_token(cfg, state)
     os.environ[TOKEN_ENV] = token  # for the api child only
-    port = cfg.api.port if args.api_port is None else args.api_port
-    sup = Supervisor(cfg, config_path, state, record_dir=Path(args.record) if args.record else None,
-                     extra_args={"api": ["--api-port", str(port)]})
-    print(f"atlas-cueing: platform {cfg.platform_id}, stages {', '.join(sup.children)}; zenoh {sup.endpoint}; "
-          f"API http://{cfg.api.host}:{port}; config {config_path}; state in {state}", flush=True)
+    try:
+        sup = Supervisor(cfg, config_path, state, record_dir=Path(args.record) if args.record else None,
+                         extra_args={"api": ["--api-port", str(port)]})
+    except EndpointBusyError as err:
+        raise UsageError(str(err)) from None
     return sup.run(args.duration)
 
 
@@ -103,7 +129,7 @@ def cmd_echo(args: argparse.Namespace) -> int:
     from .echo import run_echo
 
     cfg = _cfg(args)
-    return run_echo(cfg.zenoh, args.key_expr, args.count, args.json, listen=args.zenoh_listen or None,
+    return run_echo(cfg.zenoh, args.key_expr, args.count, args.json, listen=args.zenoh_listen or [],
                     connect=args.zenoh_connect or None, timeout_s=args.timeout)
 
 
@@ -137,6 +163,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--record", default=None, metavar="DIR", help="write each stream to a CSV in DIR")
     r.add_argument("--state-dir", default=None)
     r.add_argument("--api-port", type=int, default=None, help="port of the configuration API (default api.port)")
+    r.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
+                   help="the platform's public zenoh endpoint (repeatable; overrides zenoh.listen, "
+                        "default tcp/127.0.0.1:7447)")
     r.set_defaults(func=cmd_run)
 
     ro = sub.add_parser("router", help="a zenoh router (zenoh's own router mode), for setups across hosts")

@@ -1,10 +1,14 @@
 """``atlas-cueing run``: every stage as its own process on loopback, supervised.
 
 Stages join a zenoh full mesh on free 127.0.0.1 ports (each listens on its own and
-connects to all the others, the supervisor included), so the run needs no router and
-two runs on one machine never meet. A stage that dies is restarted (with back-off) and
-the event logged; a one-line status shows rates, latency and drops; Ctrl-C, SIGTERM or
-``--duration`` stop everything cleanly.
+connects to all the others, the supervisor included), so the run needs no router. The
+supervisor also listens on ``zenoh.listen`` (default ``tcp/127.0.0.1:7447``): the
+platform's one well-known endpoint, where ``echo``, ``serve STAGE``, simulators and
+drives connect with no flags (a peer that connects there learns the stages' endpoints
+from zenoh's gossip and links to them directly). A second run on the machine finds the
+port taken and stops before it starts anything. A stage that dies is restarted (with
+back-off) and the event logged; a one-line status shows rates, latency and drops;
+Ctrl-C, SIGTERM or ``--duration`` stop everything cleanly.
 """
 
 from __future__ import annotations
@@ -21,6 +25,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+
+import zenoh
 
 from atlas_cueing import keys
 from atlas_cueing.config import PlatformConfig
@@ -42,6 +48,53 @@ def connect_args(flag: str, endpoints: list[str], own: str | None) -> list[str]:
         if e != own:
             out += [flag, e]
     return out
+
+
+class EndpointBusyError(RuntimeError):
+    """A port ``run`` must listen on is taken; the message names it and how to change it."""
+
+
+def tcp_hostport(endpoint: str) -> tuple[str, int] | None:
+    """(host, port) of a ``tcp/HOST:PORT`` endpoint, else None."""
+    proto, _, addr = endpoint.partition("/")
+    if proto != "tcp" or ":" not in addr:
+        return None
+    host, port = addr.rsplit(":", 1)
+    try:
+        return host.strip("[]"), int(port.split("#", 1)[0])
+    except ValueError:
+        return None
+
+
+def check_free(endpoints: list[str], udp: str | None = None) -> None:
+    """Refuse, before anything starts, if a public TCP endpoint or the FlightGear UDP port
+    is taken (by another ``run``, usually)."""
+    for e in endpoints:
+        hp = tcp_hostport(e)
+        if hp is None:
+            continue
+        s = socket.socket(socket.AF_INET6 if ":" in hp[0] else socket.AF_INET, socket.SOCK_STREAM)
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # like zenoh: TIME_WAIT is no conflict
+        try:
+            s.bind(hp)
+        except OSError as err:
+            raise EndpointBusyError(
+                f"cannot listen on {e}: port {hp[1]} is in use ({err.strerror}; another atlas-cueing run or zenoh "
+                f"router?). Give this run another endpoint: --zenoh-listen tcp/127.0.0.1:PORT (config key "
+                f"zenoh.listen), and connect its clients there (--zenoh-connect, zenoh.connect)") from None
+        finally:
+            s.close()
+    if udp is not None:
+        host, port = udp.rsplit(":", 1)
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            s.bind((host, int(port)))
+        except OSError as err:
+            raise EndpointBusyError(
+                f"cannot receive FlightGear packets on udp {udp}: {err.strerror}. Change source.udp_listen "
+                "(and the simulator's port)") from None
+        finally:
+            s.close()
 
 
 def free_ports(n: int) -> list[int]:
@@ -80,21 +133,34 @@ class Supervisor:
         self.state_dir = Path(state_dir)
         self.state_dir.mkdir(parents=True, exist_ok=True)
         self.config_path = Path(config_path)
+        if cfg.source.kind == "external":  # an outside program publishes vehicle/state
+            stages = tuple(st for st in stages if st != "source")
         ports = free_ports(len(stages) + 1)
         eps = [f"tcp/127.0.0.1:{p}" for p in ports]
-        self.endpoint = eps[-1]
+        self.endpoint = eps[-1]  # the supervisor's place in the stages' mesh
+        self.public = list(cfg.zenoh.listen)  # the platform's well-known endpoint(s)
         self.children: dict[str, Child] = {}
         for i, st in enumerate(stages):
             cmd = [sys.executable, "-m", "atlas_cueing_services", "serve", st, "--config", str(self.config_path),
                    "--zenoh-listen", eps[i], *connect_args("--zenoh-connect", eps, eps[i]),
                    "--state-dir", str(self.state_dir), *(extra_args or {}).get(st, [])]
             self.children[st] = Child(st, cmd)
-        self.session = open_session(cfg.zenoh, listen=[self.endpoint], connect=eps[:-1])
+        try:
+            self.session = open_session(cfg.zenoh, listen=[self.endpoint, *self.public], connect=eps[:-1])
+        except zenoh.ZError as err:
+            raise EndpointBusyError(f"cannot listen on {', '.join(self.public)}: {err}. Give this run another "
+                                    "endpoint: --zenoh-listen tcp/127.0.0.1:PORT (config key zenoh.listen)") from None
         self.status: dict[str, dict] = {}
         self.alive: set[str] = set()
         self.status_sub = self.session.declare_subscriber(keys.status(cfg.platform_id, "*"), self._on_status)
         self.alive_sub = self.session.liveliness().declare_subscriber(
             keys.alive(cfg.platform_id, "*"), self._on_alive, history=True)
+        self.vehicle_count = 0  # vehicle states seen (the status line's rate of an external source)
+        self._vs_mark = (time.monotonic(), 0)
+        self.vehicle_hz = 0.0
+        if cfg.source.kind == "external":
+            self.vehicle_sub = self.session.declare_subscriber(keys.key(cfg.platform_id, keys.VEHICLE_STATE),
+                                                               self._on_vehicle)
         self.recorder = Recorder(self.session, cfg.platform_id, record_dir) if record_dir else None
         self.stop_event = threading.Event()
 
@@ -105,6 +171,9 @@ class Supervisor:
         except (ValueError, KeyError):
             pass
 
+    def _on_vehicle(self, _sample) -> None:
+        self.vehicle_count += 1
+
     def _on_alive(self, sample) -> None:
         stage = str(sample.key_expr).rsplit("/", 1)[-1]
         if str(sample.kind).endswith("PUT"):
@@ -114,6 +183,14 @@ class Supervisor:
 
     def status_line(self) -> str:
         parts = []
+        if self.cfg.source.kind == "external":
+            now, n = time.monotonic(), self.vehicle_count
+            t0, n0 = self._vs_mark
+            if now - t0 >= 0.5:
+                self.vehicle_hz = (n - n0) / (now - t0)
+                self._vs_mark = (now, n)
+            parts.append(f"vehicle/state external {self.vehicle_hz:.0f} Hz" if n else
+                         "vehicle/state external: waiting for a publisher")
         for st in self.children:
             s = self.status.get(st)
             c = self.children[st]

@@ -19,6 +19,7 @@ def zenoh_config(zc: ZenohConfig, listen: list[str] | None = None, connect: list
     conf.insert_json5("listen/endpoints", json.dumps(zc.listen if listen is None else listen))
     conf.insert_json5("connect/endpoints", json.dumps(zc.connect if connect is None else connect))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(zc.multicast_scouting))
+    conf.insert_json5("transport/link/tx/queue/size/real_time", json.dumps(zc.tx_queue_batches))
     if zc.low_latency:
         conf.insert_json5("transport/unicast/lowlatency", "true")
         conf.insert_json5("transport/unicast/qos/enabled", "false")
