@@ -1,0 +1,83 @@
+"""A drive controller's view: print the actuator commands of a running platform, decoded
+with ``struct`` per docs/messages.md (nothing of atlas-cueing imported), from a zenoh
+session with zenoh's default config::
+
+    python examples/print_actuator_commands.py              # tcp/127.0.0.1:7447, atlas1
+    python examples/print_actuator_commands.py --count 10 --every 100
+
+One line per printed command: seq, control time, flags, gantry position [m], wheel
+speeds [rad/s]. At the end (``--count`` reached or Ctrl-C): received and missing seqs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import struct
+
+import zenoh
+
+HEADER = struct.Struct("<2sBB16sIQq")  # 40 bytes
+BODY = struct.Struct("<Qqd3d3d3dIHH")  # source seq, source stamp, t, pos, vel, acc, flags, n, reserved
+T_ACTUATOR_COMMAND = 3
+FLAGS = {1: "STALE_SOURCE", 2: "ESTOP", 4: "WHEEL_LIMITED", 8: "HELD"}
+
+
+def decode(buf: bytes) -> dict | None:
+    """An actuator command as a dict, None if the payload is not one."""
+    if len(buf) < HEADER.size + BODY.size:
+        return None
+    magic, version, mtype, pid, stream_id, seq, stamp = HEADER.unpack_from(buf, 0)
+    if magic != b"AT" or version != 1 or mtype != T_ACTUATOR_COMMAND:
+        return None
+    b = BODY.unpack_from(buf, HEADER.size)
+    n = b[13]
+    if len(buf) != HEADER.size + BODY.size + 16 * n:
+        return None
+    w = struct.unpack_from(f"<{2 * n}d", buf, HEADER.size + BODY.size)
+    return {"platform": pid.rstrip(b"\0").decode("ascii"), "stream_id": stream_id, "seq": seq, "stamp_ns": stamp,
+            "source_seq": b[0], "t": b[2], "pos": b[3:6], "vel": b[6:9], "acc": b[9:12], "flags": b[12],
+            "wheel_speed": w[:n], "wheel_accel": w[n:]}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--connect", default="tcp/127.0.0.1:7447")
+    ap.add_argument("--platform", default="atlas1")
+    ap.add_argument("--count", type=int, default=None, help="stop after this many commands")
+    ap.add_argument("--every", type=int, default=1, help="print every Nth command")
+    a = ap.parse_args()
+    conf = zenoh.Config()  # zenoh's defaults, but: no multicast on a loopback-only machine
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/endpoints", json.dumps([a.connect]))
+    q: queue.Queue = queue.Queue()
+    n, first, last = 0, None, None
+    with zenoh.open(conf) as s:
+        sub = s.declare_subscriber(f"atlas/{a.platform}/actuator/command", lambda smp: q.put(smp.payload.to_bytes()))
+        try:
+            while a.count is None or n < a.count:
+                try:
+                    d = decode(q.get(timeout=0.5))
+                except queue.Empty:
+                    continue
+                if d is None:
+                    continue
+                first = d["seq"] if first is None else first
+                last = d["seq"]
+                if n % a.every == 0:
+                    flags = "|".join(v for k, v in FLAGS.items() if d["flags"] & k) or "-"
+                    print(f"seq {d['seq']} t {d['t']:.3f} s flags {flags} pos "
+                          + " ".join(f"{x:+.4f}" for x in d["pos"]) + " m wheels "
+                          + " ".join(f"{x:+.3f}" for x in d["wheel_speed"]) + " rad/s", flush=True)
+                n += 1
+        except KeyboardInterrupt:
+            pass
+        sub.undeclare()
+    span = 0 if first is None else last - first + 1
+    print(f"received {n} actuator commands, seq {first}..{last}, missing {span - n}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
