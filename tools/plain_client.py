@@ -58,14 +58,23 @@ def start_run(tmp: Path, low_latency: bool, duration_s: float, **source) -> tupl
     return p, endpoint, pid
 
 
-def count_window(session: zenoh.Session, pid: str, n: int, timeout_s: float) -> dict:
-    """Actuator commands of one stream from its first seq seen over the next ``n`` seqs."""
+def count_window(session: zenoh.Session, pid: str, n: int, timeout_s: float, settle_s: float = 1.0) -> dict:
+    """Actuator commands of one stream over ``n`` seqs, from the first one received
+    ``settle_s`` after the first vehicle state (the whole platform is up: while its stages
+    start, the 2 cores are busy with them)."""
     seqs: set[int] = set()
     first: list[int] = []
     stream: list[int] = []
     done = threading.Event()
+    source_up: list[float] = []
+
+    def on_vehicle(_smp: zenoh.Sample) -> None:
+        if not source_up:
+            source_up.append(time.monotonic())
 
     def on(smp: zenoh.Sample) -> None:
+        if not source_up or time.monotonic() < source_up[0] + settle_s:
+            return
         try:
             a = ActuatorCommand.decode(smp.payload.to_bytes())
         except DecodeError:
@@ -81,9 +90,11 @@ def count_window(session: zenoh.Session, pid: str, n: int, timeout_s: float) -> 
             done.set()
 
     sub = session.declare_subscriber(f"atlas/{pid}/actuator/command", on)
+    vsub = session.declare_subscriber(f"atlas/{pid}/vehicle/state", on_vehicle)
     t0 = time.monotonic()
     done.wait(timeout_s)
     sub.undeclare()
+    vsub.undeclare()
     missing = sorted(set(range(first[0], first[0] + n)) - seqs) if first else []
     runs: list[list[int]] = []  # missing seqs as [from, to] runs, relative to the first
     for m in missing:
