@@ -248,6 +248,11 @@ class Supervisor:
         from atlas_cueing.engine import warm_compiled_code
 
         warm_compiled_code(self.cfg)
+        # The supervisor's session forwards the streams to clients in zenoh's client mode
+        # (a peer links to the stages directly): it runs at the stages' priority.
+        from .stage import raise_priority
+
+        raise_priority(self.cfg.stages.nice, log, self.cfg.stages.realtime_priority)
         try:
             for st in self.children.values():  # in start order, a beat apart
                 st.start()

@@ -29,14 +29,21 @@ from atlas_cueing.messages import ActuatorCommand, DecodeError
 from atlas_cueing_services.runner import free_ports
 
 
-def plain_session(endpoint: str, mode: str = "peer") -> zenoh.Session:
+def plain_session(endpoint: str, mode: str = "peer", timeout_s: float = 60.0) -> zenoh.Session:
     """zenoh's default config: only multicast scouting off (no multicast on loopback) and
-    where to connect."""
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps(mode))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
-    return zenoh.open(conf)
+    where to connect. (A client's open fails while nothing listens: retried.)"""
+    t_end = time.monotonic() + timeout_s
+    while True:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", json.dumps(mode))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        try:
+            return zenoh.open(conf)
+        except zenoh.ZError:
+            if time.monotonic() > t_end:
+                raise
+            time.sleep(0.5)
 
 
 def start_run(tmp: Path, low_latency: bool, duration_s: float, **source) -> tuple[subprocess.Popen, str, str]:
