@@ -46,6 +46,24 @@ def test_wheel_speeds_bad_omega_exit_2(paper45_yaml: Path):
     assert r.returncode == 2 and "--omega" in r.stderr
 
 
+@pytest.mark.parametrize("omega", ["-0.5,0.2,0.1", "-.5,-0.2,-0.1"])
+def test_wheel_speeds_take_a_negative_first_component(paper45_yaml: Path, omega: str):
+    """A value starting with a minus sign is a vector, not an option (issue 10)."""
+    r = run_cli("kinematics", "wheel-speeds", str(paper45_yaml), "--omega", omega, "--json")
+    assert r.returncode == 0, r.stderr
+    same = run_cli("kinematics", "wheel-speeds", str(paper45_yaml), f"--omega={omega}", "--json")
+    assert json.loads(r.stdout) == json.loads(same.stdout)
+    assert any(abs(x) > 0 for x in json.loads(r.stdout)["wheel_speeds"])
+
+
+@pytest.mark.parametrize("omega", ["a,b,c", "-0.5,x,0.1", "1,,2", "nan,0,0"])
+def test_an_unreadable_vector_is_one_line_naming_the_option(paper45_yaml: Path, omega: str):
+    r = run_cli("kinematics", "wheel-speeds", str(paper45_yaml), "--omega", omega)
+    assert r.returncode == 2
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and "--omega" in lines[0] and repr(omega) in lines[0], r.stderr
+
+
 def test_four_wheel_report_has_no_det_and_no_paper(tmp_path: Path):
     s = 1 / math.sqrt(2)
     p = tmp_path / "four.yaml"
