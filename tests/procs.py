@@ -25,6 +25,9 @@ from atlas_cueing_services.zsession import open_session
 def make_config(tmp_path: Path, platform_id: str, **sections) -> tuple[PlatformConfig, Path]:
     data = default_config().model_dump(mode="json")
     data["platform_id"] = platform_id
+    # a run of the test listens on a free port, not on the machine's 7447 (another checkout's)
+    public = f"tcp/127.0.0.1:{free_ports(1)[0]}"
+    data["zenoh"].update({"listen": [public], "connect": [public]})
     for k, v in sections.items():
         data.setdefault(k, {}).update(v)
     cfg = PlatformConfig.model_validate(data)

@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import json
 import math
 import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import threading
@@ -113,8 +115,15 @@ class Decoded:
         self.lock = threading.Lock()
         self.states: list[VehicleState] = []
         self.acts: list[ActuatorCommand] = []
+        self.status: dict[str, dict] = {}
         self.subs = [session.declare_subscriber(keys.key(pid, keys.VEHICLE_STATE), self._state),
-                     session.declare_subscriber(keys.key(pid, keys.ACTUATOR_COMMAND), self._act)]
+                     session.declare_subscriber(keys.key(pid, keys.ACTUATOR_COMMAND), self._act),
+                     session.declare_subscriber(keys.status(pid, "*"), self._status)]
+
+    def _status(self, smp) -> None:
+        st = json.loads(smp.payload.to_bytes())
+        with self.lock:
+            self.status[st["stage"]] = st
 
     def _state(self, smp) -> None:
         with contextlib.suppress(DecodeError), self.lock:
@@ -177,6 +186,16 @@ def test_standalone_jsbsim_through_the_flightgear_bridge_matches_its_own_log(tmp
         assert len(r2.stderr.strip().splitlines()) == 1 and "Traceback" not in r2.stderr
         d = Decoded(s, run.pid)
         wait_alive(s, run.pid, {"source", "cueing", "kinematics"}, run)
+        # datagrams that are not FGNetFDM v24: counted by kind, dropped, nothing published
+        bad = [b"\x00\x00\x00", struct.pack(">I", 25) + bytes(404), struct.pack("<I", 24) + bytes(404),
+               struct.pack(">I", 24) + bytes(300)]
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            for b in bad:
+                tx.sendto(b, ("127.0.0.1", udp))
+        wait_for(lambda: d.status.get("source", {}).get("counters", {}).get("decode_errors") == 4, 30,
+                 "4 bad datagrams counted")
+        assert d.status["source"]["rejected"] == {"short": 2, "version": 2}
+        assert not d.states
         sim = subprocess.run([str(Path(sys.executable).with_name("jsbsim")),
                               "--root", os.path.dirname(jsbsim.__file__), "--script=scripts/c172_elevator_doublet.xml",
                               f"--logdirectivefile={fg}", f"--logdirectivefile={log}", "--realtime", "--end", "8"],
