@@ -108,7 +108,9 @@ def decode(buf: bytes) -> FGNetFDM:
         for x in vals:
             if not math.isfinite(x) or abs(x) > limit:
                 raise FDMDecodeError("malformed", f"FGNetFDM {name}: {x!r} is not a finite value within {limit:g}")
-    return FGNetFDM(version, v[2], v[3], v[4], *att, *rates, *acc, v[_I_CUR_TIME], v[_I_CUR_TIME + 1])
+    return FGNetFDM(version=version, longitude=v[2], latitude=v[3], altitude=v[4], phi=att[0], theta=att[1],
+                    psi=att[2], phidot=rates[0], thetadot=rates[1], psidot=rates[2], A_X_pilot=acc[0],
+                    A_Y_pilot=acc[1], A_Z_pilot=acc[2], cur_time=v[_I_CUR_TIME], warp=v[_I_CUR_TIME + 1])
 
 
 def encode(p: FGNetFDM) -> bytes:
