@@ -22,7 +22,7 @@ test: $(BIN)/atlas-cueing
 	$(BIN)/python -m pytest -q
 
 lint: $(BIN)/atlas-cueing
-	$(BIN)/ruff check atlas_cueing atlas_cueing_services tests
+	$(BIN)/ruff check atlas_cueing atlas_cueing_services tests examples tools
 	$(BIN)/mypy
 
 bench: $(BIN)/atlas-cueing

@@ -26,7 +26,7 @@ import yaml
 from atlas_cueing import keys
 from atlas_cueing.config import default_config
 from atlas_cueing.frames import quaternion_from_euler
-from atlas_cueing.messages import ActuatorCommand, DecodeError, VehicleState
+from atlas_cueing.messages import F_STALE_SOURCE, ActuatorCommand, DecodeError, VehicleState
 from atlas_cueing_services.runner import free_ports
 from tests.procs import alive_stages, wait_for
 from tools.plain_client import count_window, plain_session
@@ -204,6 +204,8 @@ def test_standalone_jsbsim_through_the_flightgear_bridge_matches_its_own_log(tmp
         L = read_log(log_csv)
         assert len(L) >= 8 * 60
         wait_for(lambda: len(d.states) >= len(L), 30, f"{len(L)} vehicle states")
+        # the sim is gone: the usual stale handling washes the platform home
+        wait_for(lambda: any(a.flags & F_STALE_SOURCE for a in d.acts[-100:]), 30, "stale commands")
         acts = list(d.acts)
         d.close()
     states = d.states
@@ -224,7 +226,7 @@ def test_standalone_jsbsim_through_the_flightgear_bridge_matches_its_own_log(tmp
     dq = np.minimum(np.abs(q - q_ref).max(axis=1), np.abs(q + q_ref).max(axis=1))
     np.testing.assert_array_less(dq, 2 * F32 * np.abs(att).sum(axis=1) + 1e-9)
     # and the platform moved: actuator commands computed from these states turned the wheels
-    live = [a for a in acts if a.source_stamp_ns > 0]
+    live = [a for a in acts if a.source_stamp_ns > 0 and not a.flags & F_STALE_SOURCE]
     assert live and max(max(abs(x) for x in a.wheel_speed) for a in live) > 0.05
     assert max(max(abs(x) for x in a.axis_pos) for a in live) > 0.005
 
