@@ -46,8 +46,9 @@ def quaternion_zyx(phi: float, theta: float, psi: float) -> tuple[float, float, 
             cr * cp * sy - sr * sp * cy)
 
 
-def open_session(endpoint: str) -> zenoh.Session:
+def open_session(endpoint: str, mode: str = "peer") -> zenoh.Session:
     conf = zenoh.Config()  # zenoh's defaults, but: no multicast on a loopback-only machine
+    conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
     return zenoh.open(conf)
@@ -55,6 +56,7 @@ def open_session(endpoint: str) -> zenoh.Session:
 
 def make_aircraft(hz: float) -> jsbsim.FGFDMExec:
     os.chdir(tempfile.mkdtemp(prefix="jsbsim-pub-"))  # JSBSim writes an output file where it runs
+    os.environ.setdefault("JSBSIM_DEBUG", "0")  # no banner
     fdm = jsbsim.FGFDMExec(None)
     fdm.set_debug_level(0)
     fdm.load_model("c172x")
@@ -75,6 +77,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--connect", default="tcp/127.0.0.1:7447")
     ap.add_argument("--platform", default="atlas1")
+    ap.add_argument("--mode", choices=("peer", "client"), default="peer", help="zenoh session mode")
     ap.add_argument("--duration", type=float, default=None, help="seconds of flight (default: until Ctrl-C)")
     ap.add_argument("--hz", type=float, default=120.0)
     a = ap.parse_args()
@@ -84,7 +87,7 @@ def main() -> int:
     props = ["accelerations/a-pilot-x-ft_sec2", "accelerations/a-pilot-y-ft_sec2", "accelerations/a-pilot-z-ft_sec2",
              "velocities/p-rad_sec", "velocities/q-rad_sec", "velocities/r-rad_sec",
              "attitude/phi-rad", "attitude/theta-rad", "attitude/psi-rad", "simulation/sim-time-sec"]
-    with open_session(a.connect) as s:
+    with open_session(a.connect, a.mode) as s:
         key = f"atlas/{a.platform}/vehicle/state"
         pub = s.declare_publisher(key, express=True)
         print(f"publishing {key} at {a.hz:g} Hz to {a.connect}", flush=True)

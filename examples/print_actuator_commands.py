@@ -45,10 +45,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--connect", default="tcp/127.0.0.1:7447")
     ap.add_argument("--platform", default="atlas1")
+    ap.add_argument("--mode", choices=("peer", "client"), default="peer", help="zenoh session mode")
     ap.add_argument("--count", type=int, default=None, help="stop after this many commands")
     ap.add_argument("--every", type=int, default=1, help="print every Nth command")
     a = ap.parse_args()
     conf = zenoh.Config()  # zenoh's defaults, but: no multicast on a loopback-only machine
+    conf.insert_json5("mode", json.dumps(a.mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("connect/endpoints", json.dumps([a.connect]))
     q: queue.Queue = queue.Queue()

@@ -317,3 +317,19 @@ def test_publisher_refuses_what_receivers_would(tmp_path):
         with pytest.raises(ValueError, match="non-finite"):
             pub.publish(math.nan, (0, 0, -9.8), (0, 0, 0))
         assert pub.seq == 1
+
+
+def test_a_taken_endpoint_or_udp_port_is_named_with_the_way_to_change_it():
+    from atlas_cueing_services.runner import EndpointBusyError, check_free
+
+    with socket.socket() as held, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as held_udp:
+        held.bind(("127.0.0.1", 0))
+        held.listen()
+        port = held.getsockname()[1]
+        with pytest.raises(EndpointBusyError, match=f"port {port} is in use.*--zenoh-listen.*zenoh.listen"):
+            check_free([f"tcp/127.0.0.1:{port}"])
+        held_udp.bind(("127.0.0.1", 0))
+        udp = f"127.0.0.1:{held_udp.getsockname()[1]}"
+        with pytest.raises(EndpointBusyError, match=r"source\.udp_listen"):
+            check_free([], udp)
+    check_free([f"tcp/127.0.0.1:{port}"], udp)  # free again
