@@ -96,8 +96,13 @@ def cmd_run(args: argparse.Namespace) -> int:
             shutil.copyfile(DEFAULT_CONFIG_PATH, config_path)
     cfg = load_config(config_path)
     if args.zenoh_listen:
-        cfg = cfg.model_copy(update={"zenoh": cfg.zenoh.model_validate(
-            {**cfg.zenoh.model_dump(), "listen": args.zenoh_listen})})
+        from pydantic import ValidationError
+
+        try:
+            zc = cfg.zenoh.model_validate({**cfg.zenoh.model_dump(), "listen": args.zenoh_listen})
+        except ValidationError as err:
+            raise UsageError(f"--zenoh-listen: {err.errors()[0]['msg'].removeprefix('Value error, ')}") from None
+        cfg = cfg.model_copy(update={"zenoh": zc})
     try:  # before anything starts: a second run on this machine stops here
         check_free(cfg.zenoh.listen, cfg.source.udp_listen if cfg.source.kind == "flightgear" else None)
     except EndpointBusyError as err:
