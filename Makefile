@@ -26,7 +26,7 @@ test-fast: $(BIN)/atlas-cueing
 	$(BIN)/python -m pytest -q -m "not process"
 
 lint: $(BIN)/atlas-cueing
-	$(BIN)/ruff check atlas_cueing atlas_cueing_services tests
+	$(BIN)/ruff check atlas_cueing atlas_cueing_services tests examples tools
 	$(BIN)/mypy
 
 bench: $(BIN)/atlas-cueing
