@@ -85,6 +85,22 @@ class Rig:
             self.step(s, cueing_alive(self.now))
         self.t_base += t_end
 
+    def load(self, rec):
+        """A recording the real source plays from now on, in real time (see step_real)."""
+        self.rec, self.j, self.rec_t0 = rec, 0, self.now
+
+    def step_real(self, source_alive=True):
+        """One millisecond of the loaded recording: the newest sample that is due (older ones
+        are lost, as on a link that was down), unless the source is silent."""
+        rec, s = self.rec, None
+        while self.j < len(rec) and rec.t[self.j] <= self.now - self.rec_t0 + 1e-12:
+            if source_alive:
+                j = self.j
+                s = vs(self.seq, self.t_base + rec.t[j], rec.f_B[j], rec.w_B[j], rec.q_NB[j])
+                self.seq += 1
+            self.j += 1
+        self.step(s)
+
     def actuators(self):
         return np.array([[*a.axis_pos, *a.axis_vel, *a.axis_acc, *a.wheel_speed, *a.wheel_accel, a.flags]
                          for a in self.out])
@@ -363,3 +379,24 @@ def test_a_forged_small_jump_on_the_real_stream_costs_at_most_a_few_commands():
         taken.append(drv.on_command(command(k), t, 0) is not None)
     assert taken[:2] == [False, False] and all(taken[2:])
     assert drv.follower.counters["resync"] == 1
+
+
+def test_the_drive_side_never_exceeds_the_machine_envelope_whatever_the_config_says():
+    """A config that somehow got past validation (built without it) is still held to the
+    envelope at the drives."""
+    from atlas_cueing.envelope import default_envelope
+
+    env = default_envelope()
+    cfg = default_config().model_copy(deep=True)
+    cfg.gantry.limits.position_m = [1e9, 1e9, 1e9]  # assignment bypasses no validator of ranges
+    cfg.drives.max_wheel_speed_rad_s = 1e9
+    drv = DriveController(cfg, DRV)
+    t = 0.0
+    rows = []
+    for k in range(3000):
+        a = drv.on_command(command(k, p=(1e6, -1e6, 1e6), Om=(1e3, 0, 0), t=t), t, 0)
+        rows.append([*a.axis_pos, *a.wheel_speed])
+        t += DT
+    rows = np.array(rows)
+    assert np.all(np.abs(rows[:, 0:3]) <= np.array(env.gantry.position_m.max) * (1 + 1e-9))
+    assert np.abs(rows[:, 3:]).max() <= env.wheel.speed_rad_s.max * (1 + 1e-9)

@@ -8,8 +8,7 @@ from __future__ import annotations
 
 import struct
 
-import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from atlas_cueing.maneuvers import maneuver
@@ -50,12 +49,16 @@ EVENT = st.one_of(
 )
 
 
-@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
-@given(st.lists(EVENT, min_size=1, max_size=40), st.integers(0, 3))
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True,
+          phases=[Phase.explicit, Phase.reuse, Phase.generate, Phase.target])
+@given(st.lists(EVENT, min_size=1, max_size=40), st.integers(0, 1))
 def test_nothing_on_the_wire_takes_the_platform_out_of_its_limits(events, where):
     r = Rig()
-    rec = maneuver(("coordinated_turn", "aileron_roll", "surge_step", "negative_g")[where], duration_s=20.0)
-    r.fly(rec, t_end=1.5)
+    # manoeuvres whose commands the drives can follow exactly (no step of angular
+    # acceleration beyond the drives' jerk limit), so that "follows again" can be exact
+    r.load(maneuver(("coordinated_turn", "surge_step")[where], duration_s=30.0))
+    for _ in range(1500):
+        r.step_real()
     for ev in events:
         kind = ev[0]
         if kind == "vehicle":
@@ -80,21 +83,21 @@ def test_nothing_on_the_wire_takes_the_platform_out_of_its_limits(events, where)
                     r.out.append(a)
         else:
             for _ in range(ev[1]):
-                r.step()
-        r.step()  # the real source and cueing go on between the attacker's messages
+                r.step_real(source_alive=False)
+        r.step_real()  # the real source and cueing go on between the attacker's messages
     # the attack is over: the real source flies on
-    r.fly(rec, t_end=2.5)
+    for _ in range(2500):
+        r.step_real()
     rows = r.actuators()
     check_within_limits(r.cfg, rows)
     assert r.cue.follower.stream_id == SRC and r.drv.follower.stream_id == CUE
     last = r.out[-500:]
     assert not any(a.flags & F_HELD for a in last)
-    # the drives follow cueing's commands again: exactly where they did not have to limit
-    # them (the manoeuvres themselves have steps of angular acceleration the drives smooth)
+    # the drives follow cueing's commands again, exactly, unlimited
     m = {c.t_s: c for c in r.motion[-600:]}
     tail = [a for a in last[-200:] if a.t_s in m]
     assert len(tail) > 150
-    exact = [a for a in tail if not a.flags & (F_WHEEL_LIMITED | F_LIMITED)]
-    assert all(abs(a.wheel_speed[0] - m[a.t_s].wheels[0]) < 1e-9 for a in exact)
-    assert max(abs(a.wheel_speed[0] - m[a.t_s].wheels[0]) for a in tail) < 0.05
-    assert r.now > 2.5 + 1.5 - DT
+    assert not any(a.flags & (F_WHEEL_LIMITED | F_LIMITED) for a in tail)
+    assert max(abs(a.wheel_speed[k] - m[a.t_s].wheels[k]) for a in tail for k in range(3)) < 1e-9
+    assert max(abs(a.axis_pos[k] - m[a.t_s].p[k]) for a in tail for k in range(3)) < 1e-9
+    assert r.now > 2.5 + 1.5 - DT and r.j < len(r.rec)

@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import PlatformConfig
+from ..envelope import MachineEnvelope, process_envelope
 from ..frames import qexp, qmul, qnormalize
 from ..kinematics import geometry_from_config
 from ..messages import (
@@ -87,19 +88,26 @@ class DriveState:
 
 
 class DriveLimits:
-    """The limits of one config as arrays; ``G`` the exact inverse kinematics."""
+    """The limits of one config as arrays, each no more than the machine envelope allows
+    (a config is checked against it when it is accepted; the drive side does not rely on
+    that); ``G`` the exact inverse kinematics."""
 
-    def __init__(self, cfg: PlatformConfig) -> None:
-        lim, d = cfg.gantry.limits, cfg.drives
-        self.P, self.V = np.array(lim.position_m, float), np.array(lim.velocity_m_s, float)
-        self.A, self.J = np.array(lim.acceleration_m_s2, float), np.array(lim.jerk_m_s3, float)
+    def __init__(self, cfg: PlatformConfig, envelope: MachineEnvelope | None = None) -> None:
+        env = envelope or process_envelope()
+        lim, d, eg = cfg.gantry.limits, cfg.drives, env.gantry
+        self.P = np.minimum(np.array(lim.position_m, float), eg.position_m.max)
+        self.V = np.minimum(np.array(lim.velocity_m_s, float), eg.velocity_m_s.max)
+        self.A = np.minimum(np.array(lim.acceleration_m_s2, float), eg.acceleration_m_s2.max)
+        self.J = np.minimum(np.array(lim.jerk_m_s3, float), eg.jerk_m_s3.max)
         wn = cfg.gantry.track_wn_rad_s
         self.kp, self.kv = wn * wn, 2.0 * wn
         self.dt = 1.0 / cfg.rates.control_hz
         self.G = np.ascontiguousarray(geometry_from_config(cfg.geometry).G)
-        self.wheel_speed, self.wheel_accel = d.max_wheel_speed_rad_s, d.max_wheel_accel_rad_s2
-        self.sphere_rate, self.sphere_accel = d.max_sphere_rate_rad_s, d.max_sphere_accel_rad_s2
-        self.sphere_jerk = d.max_sphere_jerk_rad_s3
+        self.wheel_speed = min(d.max_wheel_speed_rad_s, env.wheel.speed_rad_s.max)
+        self.wheel_accel = min(d.max_wheel_accel_rad_s2, env.wheel.accel_rad_s2.max)
+        self.sphere_rate = min(d.max_sphere_rate_rad_s, env.sphere.rate_rad_s.max)
+        self.sphere_accel = min(d.max_sphere_accel_rad_s2, env.sphere.accel_rad_s2.max)
+        self.sphere_jerk = min(d.max_sphere_jerk_rad_s3, env.sphere.jerk_rad_s3.max)
 
 
 def _clip_norm(x: np.ndarray, bound: float) -> tuple[np.ndarray, bool]:
