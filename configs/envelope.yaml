@@ -60,11 +60,16 @@ ranges:
   cueing.rotational.gain:                 {min: -2.0,  max: 2.0}
   cueing.rotational.hp_wn_rad_s:          {min: 0.05,  max: 20.0}
   cueing.rotational.hp_zeta:              {min: 0.1,   max: 5.0}
+  cueing.retune_blend_s:                  {min: 0.05,  max: 10.0}     # a live retune's blend
   conditioning.process_noise_force:       {min: 1.0e-6,  max: 1.0e+6}   # (m/s^3)^2/Hz
   conditioning.process_noise_rate:        {min: 1.0e-6,  max: 1.0e+6}   # (rad/s^2)^2/Hz
   conditioning.measurement_noise_force:   {min: 1.0e-9,  max: 1.0e+3}   # (m/s^2)^2
   conditioning.measurement_noise_rate:    {min: 1.0e-12, max: 10.0}     # (rad/s)^2
   conditioning.max_extrapolation_s:       {min: 0.001, max: 2.0}
+  conditioning.max_specific_force_m_s2:   {min: 20.0,  max: 500.0}    # |f_B| a vehicle can reach
+  conditioning.max_body_rate_rad_s:       {min: 1.0,   max: 30.0}
+  conditioning.max_specific_force_rate_m_s3: {min: 50.0, max: 1.0e+5}
+  conditioning.max_body_accel_rad_s2:     {min: 5.0,   max: 5000.0}
   rates.control_hz:                       {min: 100.0, max: 5000.0}
   perception.canal.tL_s:                  {min: 0.1,   max: 100.0}
   perception.canal.tS_s:                  {min: 0.001, max: 10.0}
@@ -80,3 +85,4 @@ ranges:
   stages.stale_blend_s:                   {min: 0.05,  max: 30.0}
   stages.status_hz:                       {min: 0.1,   max: 50.0}
   source.sim_hz:                          {min: 10.0,  max: 2000.0}
+  zenoh.tx_queue_batches:                 {min: 1.0,   max: 64.0}

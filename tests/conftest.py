@@ -20,6 +20,23 @@ def run_cli(*args: str, cwd: Path | None = None, timeout: float = 120) -> subpro
                           env={**os.environ, "PYTHONUNBUFFERED": "1"})
 
 
+def cli(*args: str, timeout: float | None = None) -> subprocess.CompletedProcess:
+    """The console script's ``main`` called in this process (the same parser and commands,
+    without a second of interpreter start-up a call); :func:`run_cli` is the real thing."""
+    import contextlib
+    import io
+
+    from atlas_cueing_services.cli import main
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            rc = main(list(args))
+        except SystemExit as e:  # argparse
+            rc = e.code if isinstance(e.code, int) else 2
+    return subprocess.CompletedProcess(["atlas-cueing", *args], rc, out.getvalue(), err.getvalue())
+
+
 @pytest.fixture(scope="session", autouse=True)
 def compiled_code_cache():
     """Compile the core once for this checkout before any test starts stage processes (on

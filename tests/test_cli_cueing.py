@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from atlas_cueing.maneuvers import MANEUVERS
-from tests.conftest import DEFAULT_CONFIG, run_cli
+from tests.conftest import DEFAULT_CONFIG, cli, run_cli
 
 HEADER = "t,x,y,z,vx,vy,vz,ax,ay,az,qw,qx,qy,qz,wx,wy,wz,w1,w2,w3"
 
@@ -27,7 +27,7 @@ def surge_csv(tmp_path_factory) -> Path:
 def test_every_maneuver_is_written(tmp_path: Path):
     for name in MANEUVERS:
         p = tmp_path / f"{name}.csv"
-        r = run_cli("maneuver", name, "--out", str(p), "--duration", "3")
+        r = cli("maneuver", name, "--out", str(p), "--duration", "3")
         assert r.returncode == 0, r.stderr
         rows = list(csv.DictReader(p.open()))
         assert len(rows) == 361
@@ -36,7 +36,7 @@ def test_every_maneuver_is_written(tmp_path: Path):
 
 
 def test_unknown_maneuver_exit_2(tmp_path: Path):
-    r = run_cli("maneuver", "barrel_of_monkeys", "--out", str(tmp_path / "x.csv"))
+    r = cli("maneuver", "barrel_of_monkeys", "--out", str(tmp_path / "x.csv"))
     assert r.returncode == 2 and "surge_step" in r.stderr
     assert not (tmp_path / "x.csv").exists()
 
@@ -44,7 +44,7 @@ def test_unknown_maneuver_exit_2(tmp_path: Path):
 @pytest.mark.parametrize("mode", ["classical", "unlimited", "attitude"])
 def test_replay_writes_commands_at_the_control_rate(tmp_path: Path, surge_csv: Path, mode: str):
     out = tmp_path / "cmd.csv"
-    r = run_cli("replay", str(surge_csv), "--config", str(DEFAULT_CONFIG), "--out", str(out), "--mode", mode)
+    r = cli("replay", str(surge_csv), "--config", str(DEFAULT_CONFIG), "--out", str(out), "--mode", mode)
     assert r.returncode == 0, r.stderr
     lines = out.read_text().splitlines()
     assert lines[0] == HEADER
@@ -79,7 +79,7 @@ def bad_file(tmp_path: Path, surge_csv: Path, row: int, col: str, value: str) ->
 def test_bad_rows_are_refused_with_row_and_column_and_no_output(tmp_path, surge_csv, row, col, value, words):
     bad = bad_file(tmp_path, surge_csv, row, col, value)
     out = tmp_path / "cmd.csv"
-    r = run_cli("replay", str(bad), "--out", str(out))
+    r = cli("replay", str(bad), "--out", str(out))
     assert r.returncode == 2
     assert words in r.stderr, r.stderr
     assert not out.exists()
@@ -89,23 +89,23 @@ def test_bad_rows_are_refused_with_row_and_column_and_no_output(tmp_path, surge_
 def test_missing_column_refused(tmp_path: Path):
     p = tmp_path / "v.csv"
     p.write_text("t,fx,fy,fz,p,q\n0,0,0,-9.8,0,0\n0.01,0,0,-9.8,0,0\n")
-    r = run_cli("replay", str(p), "--out", str(tmp_path / "o.csv"))
+    r = cli("replay", str(p), "--out", str(tmp_path / "o.csv"))
     assert r.returncode == 2 and "missing column(s) r" in r.stderr
 
 
 def test_attitude_mode_needs_euler_columns(tmp_path: Path):
     p = tmp_path / "v.csv"
     p.write_text("t,fx,fy,fz,p,q,r,extra\n0,0,0,-9.8,0,0,0,x\n0.01,0,0,-9.8,0,0,0,y\n")
-    r = run_cli("replay", str(p), "--out", str(tmp_path / "o.csv"), "--mode", "attitude")
+    r = cli("replay", str(p), "--out", str(tmp_path / "o.csv"), "--mode", "attitude")
     assert r.returncode == 2 and "phi, theta, psi" in r.stderr
-    r = run_cli("replay", str(p), "--out", str(tmp_path / "o.csv"))
+    r = cli("replay", str(p), "--out", str(tmp_path / "o.csv"))
     assert r.returncode == 0, r.stderr  # extra columns are ignored
 
 
 def test_evaluate_writes_metrics_and_plots_for_all_modes(tmp_path: Path):
     v = tmp_path / "turn.csv"
-    assert run_cli("maneuver", "coordinated_turn", "--out", str(v), "--duration", "20").returncode == 0
-    r = run_cli("evaluate", str(v), "--out", str(tmp_path / "ev"))
+    assert cli("maneuver", "coordinated_turn", "--out", str(v), "--duration", "20").returncode == 0
+    r = cli("evaluate", str(v), "--out", str(tmp_path / "ev"))
     assert r.returncode == 0, r.stderr
     m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
     assert set(m) == {"classical", "unlimited", "attitude"}
@@ -126,7 +126,7 @@ def test_evaluate_writes_metrics_and_plots_for_all_modes(tmp_path: Path):
 
 
 def test_bench_json_reports_tick_and_batch(tmp_path: Path):
-    r = run_cli("bench", "--json", "--no-pipeline", timeout=300)
+    r = cli("bench", "--json", "--no-pipeline", timeout=300)
     assert r.returncode == 0, r.stderr
     b = json.loads(r.stdout)
     assert b["tick_us"]["p50"] > 0 and b["tick_us"]["p99"] >= b["tick_us"]["p50"]

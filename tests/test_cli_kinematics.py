@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.conftest import DEFAULT_CONFIG, run_cli
+from tests.conftest import DEFAULT_CONFIG, cli, run_cli
 
 KEYS = {"n_wheels", "jacobian", "inverse_jacobian", "det", "condition_number", "singular",
         "singularity_reasons", "paper"}
@@ -29,12 +29,12 @@ def test_report_json_contract(paper45_yaml: Path):
 
 
 def test_report_readable_table():
-    r = run_cli("kinematics", "report", str(DEFAULT_CONFIG))
+    r = cli("kinematics", "report", str(DEFAULT_CONFIG))
     assert r.returncode == 0 and "condition number" in r.stdout
 
 
 def test_wheel_speeds_json(paper45_yaml: Path):
-    r = run_cli("kinematics", "wheel-speeds", str(paper45_yaml), "--omega", "0.1,-0.2,0.3", "--json")
+    r = cli("kinematics", "wheel-speeds", str(paper45_yaml), "--omega", "0.1,-0.2,0.3", "--json")
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["wheel_speeds"] == pytest.approx([-2.828427, -2.992512, -0.543022], abs=1e-6)
@@ -42,23 +42,23 @@ def test_wheel_speeds_json(paper45_yaml: Path):
 
 
 def test_wheel_speeds_bad_omega_exit_2(paper45_yaml: Path):
-    r = run_cli("kinematics", "wheel-speeds", str(paper45_yaml), "--omega", "1,2", "--json")
+    r = cli("kinematics", "wheel-speeds", str(paper45_yaml), "--omega", "1,2", "--json")
     assert r.returncode == 2 and "--omega" in r.stderr
 
 
 @pytest.mark.parametrize("omega", ["-0.5,0.2,0.1", "-.5,-0.2,-0.1"])
 def test_wheel_speeds_take_a_negative_first_component(paper45_yaml: Path, omega: str):
     """A value starting with a minus sign is a vector, not an option (issue 10)."""
-    r = run_cli("kinematics", "wheel-speeds", str(paper45_yaml), "--omega", omega, "--json")
+    r = cli("kinematics", "wheel-speeds", str(paper45_yaml), "--omega", omega, "--json")
     assert r.returncode == 0, r.stderr
-    same = run_cli("kinematics", "wheel-speeds", str(paper45_yaml), f"--omega={omega}", "--json")
+    same = cli("kinematics", "wheel-speeds", str(paper45_yaml), f"--omega={omega}", "--json")
     assert json.loads(r.stdout) == json.loads(same.stdout)
     assert any(abs(x) > 0 for x in json.loads(r.stdout)["wheel_speeds"])
 
 
 @pytest.mark.parametrize("omega", ["a,b,c", "-0.5,x,0.1", "1,,2", "nan,0,0"])
 def test_an_unreadable_vector_is_one_line_naming_the_option(paper45_yaml: Path, omega: str):
-    r = run_cli("kinematics", "wheel-speeds", str(paper45_yaml), "--omega", omega)
+    r = cli("kinematics", "wheel-speeds", str(paper45_yaml), "--omega", omega)
     assert r.returncode == 2
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and "--omega" in lines[0] and repr(omega) in lines[0], r.stderr
@@ -74,7 +74,7 @@ def test_four_wheel_report_has_no_det_and_no_paper(tmp_path: Path):
         f"    - {{contact: [{-s}, 0, {-s}], drive: [0, -1, 0], radius: 0.1, roller_angle_deg: 45}}\n"
         f"    - {{contact: [0, {-s}, {-s}], drive: [1, 0, 0], radius: 0.1, roller_angle_deg: 45}}\n"
     )
-    rep = json.loads(run_cli("kinematics", "report", str(p), "--json").stdout)
+    rep = json.loads(cli("kinematics", "report", str(p), "--json").stdout)
     assert rep["n_wheels"] == 4 and rep["det"] is None and rep["paper"] is None
     assert len(rep["jacobian"]) == 3 and len(rep["jacobian"][0]) == 4
     assert len(rep["inverse_jacobian"]) == 4
@@ -83,7 +83,7 @@ def test_four_wheel_report_has_no_det_and_no_paper(tmp_path: Path):
 def test_singular_geometry_reported_not_crashed(tmp_path: Path):
     p = tmp_path / "eq.yaml"
     p.write_text("geometry:\n  ring: {beta_deg: [0, 120, 240], r1x: 1.0, r1z: 0.0, rz: 0.1}\n")
-    r = run_cli("kinematics", "report", str(p), "--json")
+    r = cli("kinematics", "report", str(p), "--json")
     assert r.returncode == 0, r.stderr
     rep = json.loads(r.stdout)
     assert rep["singular"] is True and rep["jacobian"] is None
@@ -92,7 +92,7 @@ def test_singular_geometry_reported_not_crashed(tmp_path: Path):
 
 
 def test_sweep_writes_csv_and_png(tmp_path: Path, paper45_yaml: Path):
-    r = run_cli("kinematics", "sweep", str(paper45_yaml), "--out", str(tmp_path / "sw"), "--points", "12")
+    r = cli("kinematics", "sweep", str(paper45_yaml), "--out", str(tmp_path / "sw"), "--points", "12")
     assert r.returncode == 0, r.stderr
     rows = list(csv.DictReader((tmp_path / "sw" / "sweep.csv").open()))
     png = (tmp_path / "sw" / "sweep.png").read_bytes()
