@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import queue
 import random
+import sys
 import threading
 import time
 
@@ -122,6 +123,9 @@ class CueingStage(Stage):
         return st
 
     def run(self) -> None:
+        # the retune worker's filter design holds the GIL in slices: keep them short, so a
+        # tick waits at most about a millisecond for it
+        sys.setswitchinterval(0.0005)
         drives = self.query_drives()
         with self.lock:
             self.ctrl.start(time.monotonic(), drives)

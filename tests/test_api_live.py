@@ -16,7 +16,7 @@ import yaml
 from atlas_cueing import keys
 from atlas_cueing.config import load_config
 from atlas_cueing.frames import G0, rotation_matrix
-from atlas_cueing.messages import F_ESTOP, Header, VehicleState
+from atlas_cueing.messages import F_ESTOP, F_HELD, Header, VehicleState
 from atlas_cueing_services.api import TOKEN_ENV
 from atlas_cueing_services.runner import free_ports
 from tests.procs import Mesh, make_config, wait_for
@@ -104,10 +104,48 @@ def test_a_patch_reaches_the_running_cueing_stage_and_changes_its_output(tmp_pat
     k0 = len(before)
     assert p[k0 - 1] > 8.0  # pitched up by the sustained surge
     assert p[-1] < p[k0 - 1] - 8.0  # tilt gain 0: the cockpit levels again, at the tilt-rate limit
-    assert np.abs(np.diff(p)).max() <= 3.0 * DT * 1.01  # deg per tick: no jump at the change
+    ticks = np.diff([c.t_s for c in motion]) / DT  # > 1 where this subscriber missed one
+    assert np.abs(np.diff(p) / ticks).max() <= 3.0 * DT * 1.01  # deg per tick: no jump at the change
     a = np.array([c.a for c in motion])
-    assert np.all(np.abs(np.diff(a, axis=0)) <= np.array(cfg.gantry.limits.jerk_m_s3) * DT * (1 + 1e-9))
+    jerk = np.abs(np.diff(a, axis=0)) / ticks[:, None] / DT
+    assert np.all(jerk <= np.array(cfg.gantry.limits.jerk_m_s3) * (1 + 1e-9))
     assert load_config(cfg_path).cueing.tilt.gain == 0.0
+
+
+def test_six_live_patches_in_a_flight_give_no_hold_and_no_jerk_beyond_the_limits(tmp_path, pid):
+    """Judged where it matters, on the actuator stream: the filter design of every retune
+    runs beside the control loop, never in its way."""
+    cfg, _cfg_path, mesh, url = start_live(tmp_path, pid)
+    k_act = keys.key(pid, keys.ACTUATOR_COMMAND)
+    try:
+        s, col = mesh.watch(cfg, {"api", "kinematics", "cueing"})
+        wait_for(lambda: _up(url), 30, "the api to answer")
+        veh = Vehicle(s, pid)
+        veh.start()
+        flying = lambda: sum(1 for a in col.get(k_act) if not a.flags & F_HELD)  # noqa: E731
+        wait_for(lambda: flying() > 3000, 60, "3 s of flight")
+        for i, g in enumerate([0.5, 1.2, 0.8, 1.0, 0.3, 1.4]):
+            body = {"tilt": {"gain": g}, "rotational": {"gain": [g, g, 1.0]},
+                    "translational": {"hp_wn_rad_s": [0.5 + 0.2 * i, 1.0, 1.0]}}
+            r = httpx.patch(url + "/api/v1/config/cueing", json=body, headers=AUTH)
+            assert r.status_code == 200, r.text
+            wait_for(lambda: col.status.get("cueing", {}).get("config_revision") == 2 + i, 30,  # noqa: B023
+                     f"cueing on revision {2 + i}")
+        n = flying()
+        wait_for(lambda: flying() > n + 3000, 60, "3 s more of flight")
+        veh.stop.set()
+        act = col.get(k_act)
+    finally:
+        mesh.close()
+    first = next(i for i, a in enumerate(act) if not a.flags & F_HELD)
+    assert not [i for i, a in enumerate(act[first:]) if a.flags & F_HELD]
+    acc = np.array([a.axis_acc for a in act[first:]])
+    ticks = np.round(np.diff([a.t_s for a in act[first:]]) / DT)  # > 1 where this subscriber missed one
+    assert ticks.min() >= 1
+    jerk = np.abs(np.diff(acc, axis=0)) / ticks[:, None] / DT
+    assert np.all(jerk <= np.array(cfg.gantry.limits.jerk_m_s3) * (1 + 1e-6))
+    wa = np.array([a.wheel_accel for a in act[first:]])
+    assert np.abs(wa).max() <= cfg.drives.max_wheel_accel_rad_s2 * (1 + 1e-6)
 
 
 def test_a_singular_geometry_changes_nothing_anywhere(tmp_path, pid):

@@ -71,6 +71,7 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
         states = col.get(keys.key(pid, keys.VEHICLE_STATE))
         motion = col.get(k_motion)
         act = [a for a in col.get(keys.key(pid, keys.ACTUATOR_COMMAND)) if not a.flags & F_HELD]
+        kin_status = dict(col.status.get("kinematics", {}))
     finally:
         mesh.close()
     assert states, mesh.log_text()
@@ -101,7 +102,11 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
         np.testing.assert_array_equal(a.axis_vel, c.v)
         np.testing.assert_allclose(a.wheel_speed, c.wheels, atol=1e-12)
         n_checked += 1
-    assert n_checked > 0.95 * len(live), (n_checked, n_limited, len(live))
+    # a motion command lost on the way to the drives (the publisher drops rather than blocks
+    # under load) makes the next ones catch up within the jerk limit: flagged, a few each
+    gaps = kin_status.get("gaps", 0)
+    assert n_checked + n_limited > 0.95 * len(live), (n_checked, n_limited, len(live))
+    assert n_limited <= 100 + 10 * gaps, (n_checked, n_limited, gaps, len(live))
     # a stale source washes the platform home smoothly, within the limits
     stale = [c for c in motion if c.flags & F_STALE_SOURCE]
     assert len(stale) > 2000
@@ -220,8 +225,13 @@ def test_jsbsim_source_flies_and_publishes(tmp_path, pid):
         mesh.close()
     assert len(states) > 2000, mesh.log_text()
     t = np.array([v.t_s for v in states])
+    seq = np.array([v.header.seq for v in states])
     assert np.all(np.diff(t) > 0)
-    np.testing.assert_allclose(np.diff(t), 1 / 120, atol=1e-9)  # the sim rate, run fast
+    # the sim rate, run fast: each state 1/120 s of sim time after the one before it (the
+    # publisher drops rather than blocks for a subscriber that falls behind a burst: the
+    # sequence numbers say how many were skipped)
+    np.testing.assert_allclose(np.diff(t), np.diff(seq) / 120, atol=1e-9)
+    assert len(states) >= 0.9 * (seq[-1] - seq[0] + 1)
     f = np.array([v.f_B for v in states[:600]])
     assert f[:, 2].mean() == pytest.approx(-G0, abs=0.5)  # trimmed level flight: 1 g
     q = np.array([v.q_NB for v in states])
