@@ -71,7 +71,6 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
         states = col.get(keys.key(pid, keys.VEHICLE_STATE))
         motion = col.get(k_motion)
         act = [a for a in col.get(keys.key(pid, keys.ACTUATOR_COMMAND)) if not a.flags & F_HELD]
-        kin_status = dict(col.status.get("kinematics", {}))
     finally:
         mesh.close()
     assert states, mesh.log_text()
@@ -84,29 +83,30 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
     pushed = np.array([c.source_seq + 1 for c in live])
     ref = stream(cfg, recording_of(states), pushed_by_tick=pushed, n_ticks=len(live))
     np.testing.assert_allclose(motion_rows(live), ref[:, 1:], rtol=0, atol=1e-9)
-    # the drives got those commands through the drive-side check unchanged, but for the few
-    # it had to limit (the first ones: the drives start at rest while the turn is already
-    # running), and those it flagged. An actuator command carries the control time t_s of
-    # its motion command unchanged, so the pair is found by t_s (a float64 passed through
-    # bit for bit, a safe dict key).
+    # the drives got those commands through the drive-side check unchanged, but for those it
+    # had to smooth (the first ones: the drives start at rest while the turn is already
+    # running; and steps of angular acceleration the jitter of live input makes, beyond the
+    # sphere's jerk limit), which it flagged and kept close to the command. An actuator
+    # command carries the control time t_s of its motion command unchanged, so the pair is
+    # found by t_s (a float64 passed through bit for bit, a safe dict key).
     by_t = {c.t_s: c for c in live}
-    n_checked = n_limited = 0
+    n_checked, off = 0, []
     for a in act:
         c = by_t.get(a.t_s)
         if c is None:
             continue
         if a.flags & (F_WHEEL_LIMITED | F_LIMITED):
-            n_limited += 1
+            off.append((np.abs(np.subtract(a.wheel_speed, c.wheels)).max(), np.abs(np.subtract(a.axis_pos, c.p)).max()))
             continue
         np.testing.assert_array_equal(a.axis_pos, c.p)
         np.testing.assert_array_equal(a.axis_vel, c.v)
         np.testing.assert_allclose(a.wheel_speed, c.wheels, atol=1e-12)
         n_checked += 1
-    # a motion command lost on the way to the drives (the publisher drops rather than blocks
-    # under load) makes the next ones catch up within the jerk limit: flagged, a few each
-    gaps = kin_status.get("gaps", 0)
-    assert n_checked + n_limited > 0.95 * len(live), (n_checked, n_limited, len(live))
-    assert n_limited <= 100 + 10 * gaps, (n_checked, n_limited, gaps, len(live))
+    assert n_checked + len(off) > 0.95 * len(live), (n_checked, len(off), len(live))
+    assert n_checked > 0.75 * len(live), (n_checked, len(off), len(live))
+    if off:
+        worst = np.max(off, axis=0)
+        assert worst[0] < 0.1 and worst[1] < 1e-3, worst  # rad/s of a wheel, m of gantry
     # a stale source washes the platform home smoothly, within the limits
     stale = [c for c in motion if c.flags & F_STALE_SOURCE]
     assert len(stale) > 2000
