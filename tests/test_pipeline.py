@@ -238,7 +238,10 @@ def test_jsbsim_source_flies_and_publishes(tmp_path, pid):
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-9)
 
 
-def test_run_supervises_a_killed_cueing_stage_restarts_and_resumes_without_a_jump(tmp_path, pid):
+def test_run_supervises_killed_stages_restarts_and_resumes_without_a_jump(tmp_path, pid):
+    """kill -9 of cueing, then of kinematics, mid-flight: each is restarted and resumes from
+    where the drives are (cueing from the drives' held state, kinematics from its state
+    file), never from home."""
     import csv
     import json
     import os
@@ -274,6 +277,10 @@ def test_run_supervises_a_killed_cueing_stage_restarts_and_resumes_without_a_jum
         wait_for(lambda: status.get("cueing", {}).get("pid") not in (None, victim), 60, "a new cueing stage")
         seen = status["kinematics"]["commands_seen"]
         wait_for(lambda: status["kinematics"]["commands_seen"] > seen + 3000, 60, "commands flowing again")
+        victim = status["kinematics"]["pid"]
+        os.kill(victim, signal.SIGKILL)
+        wait_for(lambda: status.get("kinematics", {}).get("pid") not in (None, victim), 60, "a new kinematics stage")
+        wait_for(lambda: status["kinematics"].get("commands_seen", 0) > 3000, 60, "commands flowing at the new drives")
         s.close()
         run.send_signal(signal.SIGINT)
         out, err = run.communicate(timeout=30)
@@ -292,14 +299,24 @@ def test_run_supervises_a_killed_cueing_stage_restarts_and_resumes_without_a_jum
     a = np.array([[float(r[k]) for k in ("x", "y", "z", "vx", "vy", "vz", "ax", "ay", "az", "w1", "w2", "w3")]
                   for r in rows])
     flags = np.array([int(float(r["flags"])) for r in rows])
-    assert np.array_equal(np.array([int(r["seq"]) for r in rows]), np.arange(len(rows)))  # one stream, no loss
-    held = np.flatnonzero(flags & F_HELD)
-    kill_gap = held[held > 3000]  # after the first commands flowed
-    assert kill_gap.size > 50  # the drives held the platform while cueing was down
-    assert not np.any(flags[-1000:] & F_HELD)  # and followed the restarted cueing stage again
+    seq = np.array([int(r["seq"]) for r in rows])
+    restart = int(np.flatnonzero(np.diff(seq) < 0)[0]) + 1  # the new kinematics stage's stream
+    assert not np.any(np.diff(seq) < 0) or np.sum(np.diff(seq) < 0) == 1
     lim = cfg.gantry.limits
-    d = np.abs(np.diff(a, axis=0))
-    assert np.all(d[:, 6:9] <= np.array(lim.jerk_m_s3) * DT * (1 + 1e-6)), "acceleration jumped"
-    assert np.all(d[:, 3:6] <= np.array(lim.acceleration_m_s2) * DT * (1 + 1e-6)), "velocity jumped"
-    assert np.all(d[:, 9:12] <= cfg.drives.max_wheel_accel_rad_s2 * DT * (1 + 1e-6)), "a wheel speed jumped"
-    assert np.all(np.abs(a[:, 0:3]) <= np.array(lim.position_m))
+    for part, sq in ((a[:restart], seq[:restart]), (a[restart:], seq[restart:])):
+        steps = np.diff(sq)  # > 1 where the recorder missed a command (it drops, never blocks)
+        assert np.all(steps >= 1) and len(sq) >= 0.98 * (sq[-1] - sq[0] + 1)
+        d = np.abs(np.diff(part, axis=0)) / steps[:, None]
+        assert np.all(d[:, 6:9] <= np.array(lim.jerk_m_s3) * DT * (1 + 1e-6)), "acceleration jumped"
+        assert np.all(d[:, 3:6] <= np.array(lim.acceleration_m_s2) * DT * (1 + 1e-6)), "velocity jumped"
+        assert np.all(d[:, 9:12] <= cfg.drives.max_wheel_accel_rad_s2 * DT * (1 + 1e-6)), "a wheel speed jumped"
+        assert np.all(np.abs(part[:, 0:3]) <= np.array(lim.position_m))
+    old_flags = flags[:restart]
+    held = np.flatnonzero(old_flags & F_HELD)
+    assert held[held > 3000].size > 50  # the drives held the platform while cueing was down
+    # the restarted drives start where the old ones were (the state file, at most 50 ms old:
+    # within one 50 ms stretch of motion), not at home
+    jump = np.abs(a[restart, 0:3] - a[restart - 1, 0:3]).max()
+    assert jump <= np.array(lim.velocity_m_s).max() * 0.06 + 1e-3, (a[restart - 1, 0:3], a[restart, 0:3])
+    assert "resuming from the drive state kept in" in err
+    assert not np.any(flags[-1000:] & F_HELD)  # and followed cueing again
