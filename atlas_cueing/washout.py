@@ -71,6 +71,8 @@ N_PARAMS = PARAMS.size
 STATE = Layout("washout state", [
     Field("q", 4), Field("p", 3, "m"), Field("v", 3, "m/s"), Field("a", 3, "m/s^2"), Field("om", 3, "rad/s"),
     Field("tilt", 2, "rad"), Field("init"), Field("clamps"),
+    Field("psi0", unit="rad", doc="classical mode: the heading the yaw washout returns to (a preset's)"),
+    Field("qoff", 4, doc="attitude mode: q_WC = qoff q_NB (identity, or a preset's offset)"),
     Field("fu", N_FILTERS, doc="the last input of each filter slot, for a live retune"),
     Field("blend", doc="progress s in [0, 1] of a live retune's blend (1: none running)"),
     Field("blend_step", doc="its step per tick, dt / cueing.retune_blend_s"),
@@ -78,6 +80,7 @@ STATE = Layout("washout state", [
 S_Q, S_P, S_V, S_A, S_OM, S_TILT, S_INIT, S_CLAMPS = STATE.offsets(
     "q", "p", "v", "a", "om", "tilt", "init", "clamps")
 S_FU, S_BLEND, S_BLEND_STEP = STATE.offsets("fu", "blend", "blend_step")
+S_PSI0, S_QOFF = STATE.offsets("psi0", "qoff")
 INIT_FRESH, INIT_RUNNING, INIT_PRESET = 0.0, 1.0, 2.0
 N_STATE = STATE.size
 
@@ -241,13 +244,20 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
             for i in range(3):
                 _steady(fb, fa, fz, prm, F_RATE + i, w[i] - wd * d[i])
         elif mode == CLASSICAL:
-            # roll and pitch carried by the tilt state, heading by the yaw washout's output
+            # roll and pitch carried by the tilt state, the heading by a constant offset the
+            # yaw washout returns to (shifting the angle filter's state instead to output the
+            # heading would ring for seconds at hundreds of times the signal: see ``retune``)
             st[S_TILT] = math.atan2(2 * (q[0] * q[1] + q[2] * q[3]), 1 - 2 * (q[1] ** 2 + q[2] ** 2))
             st[S_TILT + 1] = math.asin(min(max(2 * (q[0] * q[2] - q[3] * q[1]), -1.0), 1.0))
-            psi = math.atan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
+            st[S_PSI0] = math.atan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2))
             for i in range(3):
                 _steady(fb, fa, fz, prm, F_ANG + i, w[i])
-            fz[F_ANG + 2, 0] += psi
+        else:
+            # attitude: follow the vehicle's attitude changes 1:1 from where the cockpit is,
+            # q_WC = qoff q_NB with qoff = q_WC q_NB^* now
+            qo = qnormalize(qmul(q, (qv[0], -qv[1], -qv[2], -qv[3])))
+            for i in range(4):
+                st[S_QOFF + i] = qo[i]
         fW = qrotate(q, f)
         for i in range(3):
             u = fW[i] + (G0 if i == 2 else 0.0)
@@ -256,6 +266,8 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
         st[S_INIT] = INIT_RUNNING
         st[S_BLEND] = 1.0
         return
+    st[S_PSI0] = 0.0
+    st[S_QOFF], st[S_QOFF + 1], st[S_QOFF + 2], st[S_QOFF + 3] = 1.0, 0.0, 0.0, 0.0
     if mode == UNLIMITED:
         # The cockpit starts already tilted onto the sustained specific force.
         tgt = _tilt_target(f[0], f[1], f[2], prm[P_TILT_GAIN])
@@ -377,9 +389,10 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
         a0 = _step(fb, fa, fz, st, F_ANG, w[0])
         a1 = _step(fb, fa, fz, st, F_ANG + 1, w[1])
         a2 = _step(fb, fa, fz, st, F_ANG + 2, w[2])
-        q_new = _q_from_euler(st[S_TILT] + a0, st[S_TILT + 1] + a1, a2)
+        q_new = _q_from_euler(st[S_TILT] + a0, st[S_TILT + 1] + a1, a2 + st[S_PSI0])
     else:
-        q_new = (qv[0], qv[1], qv[2], qv[3])
+        q_new = qnormalize(qmul((st[S_QOFF], st[S_QOFF + 1], st[S_QOFF + 2], st[S_QOFF + 3]),
+                                (qv[0], qv[1], qv[2], qv[3])))
 
     # Omega in W from the change of attitude over the tick: q_new q^* = exp(Omega dt)
     Om = qlog(qmul(q_new, (q[0], -q[1], -q[2], -q[3])))

@@ -307,7 +307,7 @@ def _estop_reason(body: bytes, content_type: str) -> str:
     if text:
         try:
             data = json.loads(text)
-        except ValueError:
+        except (ValueError, RecursionError):  # a reason is optional: nothing stops the e-stop
             data = None
         if isinstance(data, dict):
             reason = data.get("reason")
@@ -482,7 +482,10 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
     async def estop(request: Request) -> dict:
         """Engage the e-stop. Whatever the body (none, JSON, a form, garbage), an authorised
         POST engages it; the reason is optional."""
-        reason = _estop_reason(await request.body(), request.headers.get("content-type", ""))
+        try:
+            reason = _estop_reason(await request.body(), request.headers.get("content-type", ""))
+        except Exception:  # nothing about the body may keep the e-stop from engaging
+            reason = "operator"
         log.warning("E-STOP engaged over the API: %s", reason)
         return await run_in_threadpool(bus.set_estop, True, reason)
 

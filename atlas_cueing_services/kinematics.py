@@ -19,6 +19,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import zenoh
 
 from atlas_cueing import keys
@@ -36,12 +37,17 @@ from .zsession import binary_publisher
 STATE_FILE_PERIOD_S = 0.05
 
 
-def load_drive_state(path: Path) -> DriveState | None:
-    """The drives' last position and attitude, at rest; None without a usable file."""
+def load_drive_state(path: Path, cfg: PlatformConfig) -> DriveState | None:
+    """The drives' last position and attitude, at rest; None without a usable file (missing,
+    larger than a state can be, unreadable, or a position outside the stroke: the drives
+    cannot be there, so the file is not to be believed)."""
     try:
-        d = json.loads(path.read_text())
-        s = DriveState.from_dict(d)
-    except (OSError, ValueError, TypeError, AttributeError):
+        if path.stat().st_size > 64 * 1024:
+            return None
+        s = DriveState.from_dict(json.loads(path.read_text()))
+    except (OSError, ValueError, TypeError, AttributeError, RecursionError):
+        return None
+    if np.any(np.abs(s.p) > np.array(cfg.gantry.limits.position_m)):
         return None
     return DriveState(p=s.p, q=s.q)
 
@@ -52,7 +58,9 @@ class KinematicsStage(Stage):
     def __init__(self, *args, state_dir: Path | None = None, **kw) -> None:
         super().__init__(*args, **kw)
         self.state_file = Path(state_dir) / "drive-state.json" if state_dir else None
-        restored = load_drive_state(self.state_file) if self.state_file else None
+        restored = load_drive_state(self.state_file, self.cfg) if self.state_file else None
+        if self.state_file is not None and restored is None and self.state_file.exists():
+            self.log.warning("%s is not a state the drives can be in: starting from home", self.state_file)
         self.ctrl = DriveController(self.cfg, random.getrandbits(32), restored)
         if restored is not None:
             self.log.info("resuming from the drive state kept in %s: p=%s", self.state_file, restored.p.tolist())

@@ -320,3 +320,10 @@ def test_every_response_is_valid_json(api):
         assert r.status_code == 200
         json.loads(r.text, parse_constant=lambda c, p=path: pytest.fail(f"{p}: {c} in the response"))
     assert math.isfinite(api.client.get("/api/v1/envelope").json()["sphere"]["rate_rad_s"]["max"])
+
+
+@pytest.mark.parametrize("body", ["[" * 5000, '{"reason": ' * 3000 + '"x"' + "}" * 3000, "{" * 10_000])
+def test_a_deeply_nested_estop_body_still_engages_the_estop(api, body):
+    r = api.client.post("/api/v1/safety/estop", content=body, headers={**AUTH, "Content-Type": "application/json"})
+    assert r.status_code == 200, r.text
+    assert api.client.get("/healthz").json()["estop"] is True

@@ -166,3 +166,23 @@ def test_a_retune_to_a_different_config_stays_bounded_and_converges_to_the_new_d
         scale = np.abs(judged(ref_new)).max(axis=0) + 1e-3
         err = np.abs(judged(rows)[-1000:] - judged(ref_new)[-1000:]).max(axis=0) / scale
         assert err.max() < 0.05, f"{name}: {err.max():.3f}"
+
+
+@pytest.mark.parametrize(("old", "new"), [("unlimited", "classical"), ("classical", "attitude"),
+                                          ("unlimited", "attitude"), ("attitude", "unlimited"),
+                                          ("classical", "unlimited"), ("attitude", "classical")])
+def test_a_live_change_of_mode_mid_manoeuvre_starts_the_new_mode_from_the_present_attitude(old, new):
+    """The reproduction: unlimited -> classical mid-turn commanded 202 rad/s, classical ->
+    attitude 580 rad/s (the new mode started from its own idea of the attitude). Now the
+    attitude is continuous across the switch and the sphere rate no more than the two modes
+    ask of it on their own."""
+    cfg_old, cfg_new = with_mode(default_config(), old), with_mode(default_config(), new)
+    for name in ("coordinated_turn", "aileron_roll", "loop"):
+        rec = maneuver(name, duration_s=12.0)
+        rows = np.array(stream(cfg_old, rec, {6000: cfg_new}))
+        peak = max(np.abs(np.array(stream(c, rec))[:, 13:16]).max() for c in (cfg_old, cfg_new))
+        assert np.isfinite(rows).all()
+        assert np.abs(rows[:, 13:16]).max() <= 1.2 * peak + 0.05, name
+        q = rows[:, 9:13]
+        turn = 2 * np.degrees(np.arccos(np.clip(np.abs(np.sum(q[1:] * q[:-1], axis=1)), 0, 1)))
+        assert turn[5990:6010].max() < 0.2, name  # deg in one tick: no jump of attitude

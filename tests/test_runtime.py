@@ -394,9 +394,30 @@ def test_the_drive_side_never_exceeds_the_machine_envelope_whatever_the_config_s
     t = 0.0
     rows = []
     for k in range(3000):
-        a = drv.on_command(command(k, p=(1e6, -1e6, 1e6), Om=(1e3, 0, 0), t=t), t, 0)
+        a = drv.on_command(command(k, p=(1e3, -1e3, 1e3), Om=(1e3, 0, 0), t=t), t, 0)
         rows.append([*a.axis_pos, *a.wheel_speed])
         t += DT
     rows = np.array(rows)
     assert np.all(np.abs(rows[:, 0:3]) <= np.array(env.gantry.position_m.max) * (1 + 1e-9))
     assert np.abs(rows[:, 3:]).max() <= env.wheel.speed_rad_s.max * (1 + 1e-9)
+
+
+@pytest.mark.parametrize("text", ['{"p": [0.9, 0, 0]}', '{"p": [1e308, 0, 0]}', '{"p": [100, 0, 0]}', "[" * 5000,
+                                  '{"p": [NaN, 0, 0]}', '{"q_WC": [2, 0, 0, 0]}', "not json"])
+def test_a_drive_state_file_the_drives_cannot_be_in_is_refused(tmp_path, text):
+    from atlas_cueing_services.kinematics import load_drive_state
+
+    cfg = default_config().model_copy(deep=True)
+    cfg.gantry.limits.position_m = [0.5, 0.5, 0.5]
+    f = tmp_path / "drive-state.json"
+    f.write_text(text)
+    assert load_drive_state(f, cfg) is None
+
+
+def test_a_drive_state_file_inside_the_stroke_is_taken_at_rest(tmp_path):
+    from atlas_cueing_services.kinematics import load_drive_state
+
+    f = tmp_path / "drive-state.json"
+    f.write_text('{"p": [0.3, -0.2, 0.1], "v": [1, 0, 0], "Omega": [0.5, 0, 0]}')
+    s = load_drive_state(f, default_config())
+    assert s is not None and s.p.tolist() == [0.3, -0.2, 0.1] and s.at_rest()

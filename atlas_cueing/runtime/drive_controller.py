@@ -45,6 +45,9 @@ from ..messages import (
 from ..workspace import follow_axis
 from .streams import StreamFollower
 
+#: A command field beyond this (SI units) is a fault, refused before any arithmetic.
+MAX_MAGNITUDE = 1e4
+
 #: Commands a second the drive side admits from its producer, as a multiple of the control
 #: rate (a flood beyond it is refused and counted).
 FLOOD_FACTOR = 1.5
@@ -110,6 +113,16 @@ class DriveLimits:
         self.sphere_jerk = min(d.max_sphere_jerk_rad_s3, env.sphere.jerk_rad_s3.max)
 
 
+def _stop_distance(v_out: float, a_out: float, A: float, J: float) -> float:
+    """How far an axis moving outward at v_out [m/s] with acceleration a_out [m/s^2] still
+    goes before it stops, on the braking curve of ``workspace.bounded_step`` (deceleration
+    A/2 after a jerk ramp of 2 A / J; a_out first brought to zero at J/2)."""
+    ta = 2.0 * max(a_out, 0.0) / J
+    v = max(v_out, 0.0) + max(a_out, 0.0) * ta
+    tj = 2.0 * A / J
+    return v * ta + v * tj + v * v / A
+
+
 def _clip_norm(x: np.ndarray, bound: float) -> tuple[np.ndarray, bool]:
     n = float(np.linalg.norm(x))
     if n > bound:
@@ -134,8 +147,10 @@ class DriveController:
         self.seq = 0
         self.s = state or DriveState()
         # limits in force: the config's, or on the way to them after a tighter config
-        self.P_eff, self.V_eff, self.A_eff = self.lim.P.copy(), self.lim.V.copy(), self.lim.A.copy()
-        self.Vs_eff, self.As_eff = self.lim.sphere_rate, self.lim.sphere_accel
+        L = self.lim
+        self.P_eff, self.V_eff, self.A_eff, self.J_eff = L.P.copy(), L.V.copy(), L.A.copy(), L.J.copy()
+        self.Vs_eff, self.As_eff, self.Js_eff = L.sphere_rate, L.sphere_accel, L.sphere_jerk
+        self.Ws_eff, self.Aw_eff = L.wheel_speed, L.wheel_accel
         self._ease_into_limits()
         self.follower = StreamFollower(takeover_s=cfg.stages.command_timeout_ms * 1e-3,
                                        rate_hz=FLOOD_FACTOR * cfg.rates.control_hz, burst=50.0)
@@ -170,16 +185,41 @@ class DriveController:
     # -- the limits in force ------------------------------------------------------------------
 
     def _ease_into_limits(self) -> None:
-        """Move the limits in force towards the config's as far as the motion allows."""
+        """Move the limits in force towards the config's as far as the motion allows.
+
+        A looser limit takes effect at once. A tighter one is reached by braking: the
+        acceleration and jerk limits in force stay the old ones until the motion is inside
+        the new limits (so braking keeps the capacity the motion was planned with); the
+        velocity limit comes down at half the deceleration limit; the stroke in force never
+        ends inside the point where the present motion can stop (it comes in as the axis
+        does, tracking a command clipped to the new stroke).
+        """
         s, lim, dt = self.s, self.lim, self.dt
-        # position: never inside where the axis is (it comes in by tracking a command
-        # clipped to the new stroke); velocity and acceleration: ramped down
-        self.P_eff = np.maximum(lim.P, np.minimum(self.P_eff, np.abs(s.p) + 1e-9))
-        self.V_eff = np.maximum(lim.V, np.minimum(self.V_eff - 0.5 * lim.A * dt, np.maximum(np.abs(s.v), lim.V)))
-        self.A_eff = np.maximum(lim.A, np.minimum(self.A_eff - 0.5 * lim.J * dt, np.maximum(np.abs(s.a), lim.A)))
+        for i in range(3):
+            p, v, a = abs(s.p[i]), s.v[i], s.a[i]
+            out = 1.0 if s.p[i] >= 0 else -1.0  # outward
+            inside = (p <= lim.P[i] and abs(v) <= lim.V[i] and abs(a) <= lim.A[i]
+                      and p + _stop_distance(v * out, a * out, lim.A[i], lim.J[i]) + 2.0 * abs(v) * dt
+                      <= 0.9 * lim.P[i])
+            if inside:
+                self.A_eff[i], self.J_eff[i] = lim.A[i], lim.J[i]
+            else:
+                self.A_eff[i], self.J_eff[i] = max(lim.A[i], self.A_eff[i]), max(lim.J[i], self.J_eff[i])
+            self.V_eff[i] = max(lim.V[i], min(self.V_eff[i] - 0.5 * self.A_eff[i] * dt, max(abs(v), lim.V[i])))
+            reach = p + _stop_distance(v * out, a * out, self.A_eff[i], self.J_eff[i]) + 2.0 * abs(v) * dt
+            self.P_eff[i] = max(lim.P[i], min(self.P_eff[i], reach))
+        G = lim.G
         om, al = float(np.linalg.norm(s.Omega)), float(np.linalg.norm(s.Omega_dot))
-        self.Vs_eff = max(lim.sphere_rate, min(self.Vs_eff - 0.5 * lim.sphere_accel * dt, max(om, lim.sphere_rate)))
-        self.As_eff = max(lim.sphere_accel, min(self.As_eff - 0.5 * lim.sphere_jerk * dt, max(al, lim.sphere_accel)))
+        ws, wa = float(np.abs(G @ s.Omega).max()), float(np.abs(G @ s.Omega_dot).max())
+        inside = om <= lim.sphere_rate and al <= lim.sphere_accel and ws <= lim.wheel_speed and wa <= lim.wheel_accel
+        if inside:
+            self.As_eff, self.Js_eff, self.Aw_eff = lim.sphere_accel, lim.sphere_jerk, lim.wheel_accel
+        else:
+            self.As_eff = max(lim.sphere_accel, self.As_eff)
+            self.Js_eff = max(lim.sphere_jerk, self.Js_eff)
+            self.Aw_eff = max(lim.wheel_accel, self.Aw_eff)
+        self.Vs_eff = max(lim.sphere_rate, min(self.Vs_eff - 0.5 * self.As_eff * dt, max(om, lim.sphere_rate)))
+        self.Ws_eff = max(lim.wheel_speed, min(self.Ws_eff - 0.5 * self.Aw_eff * dt, max(ws, lim.wheel_speed)))
 
     # -- one drive tick -----------------------------------------------------------------------
 
@@ -190,7 +230,7 @@ class DriveController:
         for i in range(3):
             pc = min(max(p_c[i], -lim.P[i]), lim.P[i])
             p, v, a, clamped = follow_axis(s.p[i], s.v[i], s.a[i], pc, v_c[i], a_c[i], self.P_eff[i], self.V_eff[i],
-                                           self.A_eff[i], lim.J[i], lim.kp, lim.kv, self.dt)
+                                           self.A_eff[i], self.J_eff[i], lim.kp, lim.kv, self.dt)
             if clamped:
                 self.counters["position_clamps"] += 1
             if abs(a - a_c[i]) > 1e-9 * max(1.0, abs(a_c[i])) or pc != p_c[i]:
@@ -212,7 +252,7 @@ class DriveController:
         e = Om_c - (s.Omega + Omd_c * dt)
         en = float(np.linalg.norm(e))
         corr = e / dt
-        close = math.sqrt(lim.sphere_jerk * en)
+        close = math.sqrt(self.Js_eff * en)
         if en / dt > close:
             corr = corr * (close / (en / dt))
             limited = True
@@ -222,26 +262,32 @@ class DriveController:
         om = float(np.linalg.norm(s.Omega))
         if om > 1e-12:
             r = s.Omega / om
-            v_dir = min(self.Vs_eff, lim.wheel_speed / max(float(np.abs(G @ r).max()), 1e-12))
+            v_dir = min(self.Vs_eff, self.Ws_eff / max(float(np.abs(G @ r).max()), 1e-12))
             margin = v_dir - om
             a_out = float(alpha @ r)
-            a_max = min(math.sqrt(lim.sphere_jerk * margin) if margin > 0 else -math.sqrt(-lim.sphere_jerk * margin),
+            a_max = min(math.sqrt(self.Js_eff * margin) if margin > 0 else -math.sqrt(-self.Js_eff * margin),
                         margin / dt)
             if a_out > a_max:
                 alpha = alpha + (a_max - a_out) * r
                 limited = True
         # jerk on the change of acceleration, then the acceleration limits
-        d_alpha, lj = _clip_norm(alpha - s.Omega_dot, lim.sphere_jerk * dt)
+        if not np.isfinite(alpha).all():  # cannot happen for a command within MAX_MAGNITUDE
+            alpha = -s.Omega_dot.copy()
+            limited = True
+        d_alpha, lj = _clip_norm(alpha - s.Omega_dot, self.Js_eff * dt)
         alpha = s.Omega_dot + d_alpha
         alpha, la = _clip_norm(alpha, self.As_eff)
         wa = float(np.abs(G @ alpha).max())
-        if wa > lim.wheel_accel:
-            alpha = alpha * (lim.wheel_accel / wa)
+        if wa > self.Aw_eff:
+            alpha = alpha * (self.Aw_eff / wa)
             la = True
         Om = s.Omega + alpha * dt
-        # last resort (should never act: the braking curve above keeps inside)
-        ws = float(np.abs(G @ Om).max())
-        scale = min(1.0, self.Vs_eff / max(float(np.linalg.norm(Om)), 1e-300), lim.wheel_speed / max(ws, 1e-300))
+        # last resort (the braking curve above keeps inside): never faster than the limit in
+        # force, nor than now if above it (coming down is the braking curve's, not a step)
+        om_new, ws = float(np.linalg.norm(Om)), float(np.abs(G @ Om).max())
+        om_cap = max(self.Vs_eff, float(np.linalg.norm(s.Omega)))
+        ws_cap = max(self.Ws_eff, float(np.abs(G @ s.Omega).max()))
+        scale = min(1.0, om_cap / max(om_new, 1e-300), ws_cap / max(ws, 1e-300))
         if scale < 1.0:
             Om = Om * scale
             alpha = (Om - s.Omega) / dt
@@ -270,6 +316,12 @@ class DriveController:
             return f"{len(cmd.wheels)} wheel speeds for a {self.lim.G.shape[0]}-wheel platform"
         if abs(sum(c * c for c in cmd.q_WC) - 1.0) > 1e-6:
             return "attitude quaternion not of unit norm"
+        # beyond any machine by orders of magnitude: not a command but a fault (and the
+        # arithmetic of following it could overflow)
+        for name, x in (("p", cmd.p), ("v", cmd.v), ("a", cmd.a), ("Omega", cmd.Omega),
+                        ("Omega_dot", cmd.Omega_dot), ("wheels", cmd.wheels)):
+            if max((abs(c) for c in x), default=0.0) > MAX_MAGNITUDE:
+                return f"{name} {max(abs(c) for c in x):.3g} beyond any machine (> {MAX_MAGNITUDE:g})"
         return None
 
     def on_payload(self, payload: bytes, now: float, wall_ns: int) -> ActuatorCommand | None:
