@@ -421,3 +421,45 @@ def test_a_drive_state_file_inside_the_stroke_is_taken_at_rest(tmp_path):
     f.write_text('{"p": [0.3, -0.2, 0.1], "v": [1, 0, 0], "Omega": [0.5, 0, 0]}')
     s = load_drive_state(f, default_config())
     assert s is not None and s.p.tolist() == [0.3, -0.2, 0.1] and s.at_rest()
+
+
+def _tightened(field, value):
+    def f(c):
+        setattr(c.gantry.limits, field, value)
+    return f
+
+
+@pytest.mark.parametrize("tighten", [
+    _tightened("position_m", [0.05, 0.05, 0.05]), _tightened("velocity_m_s", [0.1, 0.1, 0.1]),
+    _tightened("acceleration_m_s2", [0.2, 0.2, 0.2]), _tightened("jerk_m_s3", [2.0, 2.0, 2.0])],
+    ids=["stroke", "velocity", "acceleration", "jerk"])
+@pytest.mark.parametrize("at_s", [0.3, 2.5])
+def test_a_limit_tightened_while_the_gantry_moves_is_reached_by_braking_never_a_step(tighten, at_s):
+    """The gantry swings through +-0.8 m at 1.2 rad/s; one limit is tightened mid-swing.
+    Every actuator command stays within the limits the motion was planned with while it
+    brakes into the new ones: no velocity step beyond the old deceleration, no
+    acceleration step beyond the old jerk, no last-resort position clamp."""
+    cfg = default_config()
+    drv = DriveController(cfg, DRV)
+    tight = cfg.model_copy(deep=True)
+    tighten(tight)
+    rows, t = [], 0.0
+    for k in range(6000):
+        if k == int(at_s / DT):
+            drv.apply(tight)
+        p, v, a = 0.8 * math.sin(1.2 * t), 0.96 * math.cos(1.2 * t), -1.152 * math.sin(1.2 * t)
+        cmd = MotionCommand(Header(PID, CUE, k, 0), 0, 0, t, (p, 0.5 * p, 0.3 * p), (v, 0.5 * v, 0.3 * v),
+                            (a, 0.5 * a, 0.3 * a), (1, 0, 0, 0), (0, 0, 0), (0, 0, 0), 0, (0.0, 0.0, 0.0))
+        out = drv.on_command(cmd, t, 0)
+        rows.append([*out.axis_pos, *out.axis_vel, *out.axis_acc])
+        t += DT
+    r = np.array(rows)
+    lim = cfg.gantry.limits
+    assert drv.counters["position_clamps"] == 0
+    assert np.all(np.abs(np.diff(r[:, 3:6], axis=0)) <= np.array(lim.acceleration_m_s2) * DT * 1.0001)
+    assert np.all(np.abs(np.diff(r[:, 6:9], axis=0)) <= np.array(lim.jerk_m_s3) * DT * 1.0001)
+    assert np.all(np.abs(r[:, 0:3]) <= np.array(lim.position_m))
+    # and in the end within the new ones
+    new = tight.gantry.limits
+    assert np.all(np.abs(r[-500:, 0:3]) <= np.array(new.position_m) * 1.0001)
+    assert np.all(np.abs(r[-500:, 3:6]) <= np.array(new.velocity_m_s) * 1.0001 + 1e-9)

@@ -123,6 +123,13 @@ def _stop_distance(v_out: float, a_out: float, A: float, J: float) -> float:
     return v * ta + v * tj + v * v / A
 
 
+def _stop_at(p: float, v: float, a: float, A: float, J: float, dt: float) -> float:
+    """|Where an axis at p [m] moving at v [m/s] stops| on that braking curve, towards the
+    end it moves to, with a margin of two ticks."""
+    way = 1.0 if v >= 0 else -1.0
+    return abs(p + way * (_stop_distance(abs(v), a * way, A, J) + 2.0 * abs(v) * dt))
+
+
 def _clip_norm(x: np.ndarray, bound: float) -> tuple[np.ndarray, bool]:
     n = float(np.linalg.norm(x))
     if n > bound:
@@ -196,17 +203,15 @@ class DriveController:
         """
         s, lim, dt = self.s, self.lim, self.dt
         for i in range(3):
-            p, v, a = abs(s.p[i]), s.v[i], s.a[i]
-            out = 1.0 if s.p[i] >= 0 else -1.0  # outward
-            inside = (p <= lim.P[i] and abs(v) <= lim.V[i] and abs(a) <= lim.A[i]
-                      and p + _stop_distance(v * out, a * out, lim.A[i], lim.J[i]) + 2.0 * abs(v) * dt
-                      <= 0.9 * lim.P[i])
+            p, v, a = s.p[i], s.v[i], s.a[i]
+            inside = (abs(p) <= lim.P[i] and abs(v) <= lim.V[i] and abs(a) <= lim.A[i]
+                      and _stop_at(p, v, a, lim.A[i], lim.J[i], dt) <= 0.9 * lim.P[i])
             if inside:
                 self.A_eff[i], self.J_eff[i] = lim.A[i], lim.J[i]
             else:
                 self.A_eff[i], self.J_eff[i] = max(lim.A[i], self.A_eff[i]), max(lim.J[i], self.J_eff[i])
             self.V_eff[i] = max(lim.V[i], min(self.V_eff[i] - 0.5 * self.A_eff[i] * dt, max(abs(v), lim.V[i])))
-            reach = p + _stop_distance(v * out, a * out, self.A_eff[i], self.J_eff[i]) + 2.0 * abs(v) * dt
+            reach = max(abs(p), _stop_at(p, v, a, self.A_eff[i], self.J_eff[i], dt))
             self.P_eff[i] = max(lim.P[i], min(self.P_eff[i], reach))
         G = lim.G
         om, al = float(np.linalg.norm(s.Omega)), float(np.linalg.norm(s.Omega_dot))
