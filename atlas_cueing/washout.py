@@ -201,20 +201,19 @@ def _classical_tilt_target(fl: float, k: float, max_rad: float) -> float:
 
 
 @compiled
-def _step(fb: np.ndarray, fa: np.ndarray, fz: np.ndarray, st: np.ndarray, i: int, x: float) -> float:
+def _step(fb: np.ndarray, fa: np.ndarray, fz: np.ndarray, st: np.ndarray, wb: float, i: int, x: float) -> float:
     """Filter slot i steps on input x (kept in st for a retune).
 
-    During the blend of a live retune, row i + N_FILTERS of the bank still runs the design
-    in force before it, on the same input, and the output moves from that design's to the
-    new one's along a smoothstep in s (continuous, with a continuous slope):
-        y = y_new + w (y_old - y_new),  w = 1 - s^2 (3 - 2 s).
+    During the blend of a live retune (``wb`` > 0, the old design's weight), row
+    i + N_FILTERS of the bank still runs the design in force before it, on the same input,
+    and the output moves from that design's to the new one's along a smoothstep in the
+    blend's progress s (continuous, with a continuous slope):
+        y = y_new + wb (y_old - y_new),  wb = 1 - s^2 (3 - 2 s).
     """
     st[S_FU + i] = x
     y = flt.tdf2_step(fb, fa, fz, i, x)
-    s = st[S_BLEND]
-    if s < 1.0:
-        y_old = flt.tdf2_step(fb, fa, fz, i + N_FILTERS, x)
-        y = y + (1.0 - s * s * (3.0 - 2.0 * s)) * (y_old - y)
+    if wb > 0.0:
+        y = y + wb * (flt.tdf2_step(fb, fa, fz, i + N_FILTERS, x) - y)
     return y
 
 
@@ -355,10 +354,12 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
     dt = prm[P_DT]
     mode = int(prm[P_MODE])
     q = (st[S_Q], st[S_Q + 1], st[S_Q + 2], st[S_Q + 3])
+    sb = st[S_BLEND]
+    wb = 1.0 - sb * sb * (3.0 - 2.0 * sb) if sb < 1.0 else 0.0  # the old design's weight
 
-    fl0 = _step(fb, fa, fz, st, F_TILT, f[0])
-    fl1 = _step(fb, fa, fz, st, F_TILT + 1, f[1])
-    fl2 = _step(fb, fa, fz, st, F_TILT + 2, f[2])
+    fl0 = _step(fb, fa, fz, st, wb, F_TILT, f[0])
+    fl1 = _step(fb, fa, fz, st, wb, F_TILT + 1, f[1])
+    fl2 = _step(fb, fa, fz, st, wb, F_TILT + 2, f[2])
 
     if mode == UNLIMITED:
         # "up" as seen in the cockpit, and where the sustained specific force wants it
@@ -373,11 +374,11 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
         # w_B = (w_B . d) d  [about the vertical: followed]  +  w_perp  [tilting: high-passed]
         wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
         wc0 = wd * d[0] - k_tilt * rv[0] + _step(
-            fb, fa, fz, st, F_RATE, w[0] - wd * d[0])
+            fb, fa, fz, st, wb, F_RATE, w[0] - wd * d[0])
         wc1 = wd * d[1] - k_tilt * rv[1] + _step(
-            fb, fa, fz, st, F_RATE + 1, w[1] - wd * d[1])
+            fb, fa, fz, st, wb, F_RATE + 1, w[1] - wd * d[1])
         wc2 = wd * d[2] - k_tilt * rv[2] + _step(
-            fb, fa, fz, st, F_RATE + 2, w[2] - wd * d[2])
+            fb, fa, fz, st, wb, F_RATE + 2, w[2] - wd * d[2])
         # q_WC <- q_WC exp(w_c dt): body-frame rotation over the tick
         q_new = qnormalize(qmul(q, qexp((wc0 * dt, wc1 * dt, wc2 * dt))))
     elif mode == CLASSICAL:
@@ -386,9 +387,9 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
         step = prm[P_TILT_RATE] * dt
         st[S_TILT] += min(max(ph_t - st[S_TILT], -step), step)
         st[S_TILT + 1] += min(max(th_t - st[S_TILT + 1], -step), step)
-        a0 = _step(fb, fa, fz, st, F_ANG, w[0])
-        a1 = _step(fb, fa, fz, st, F_ANG + 1, w[1])
-        a2 = _step(fb, fa, fz, st, F_ANG + 2, w[2])
+        a0 = _step(fb, fa, fz, st, wb, F_ANG, w[0])
+        a1 = _step(fb, fa, fz, st, wb, F_ANG + 1, w[1])
+        a2 = _step(fb, fa, fz, st, wb, F_ANG + 2, w[2])
         q_new = _q_from_euler(st[S_TILT] + a0, st[S_TILT + 1] + a1, a2 + st[S_PSI0])
     else:
         q_new = qnormalize(qmul((st[S_QOFF], st[S_QOFF + 1], st[S_QOFF + 2], st[S_QOFF + 3]),
@@ -409,9 +410,9 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
     fW = qrotate(q_new, f)
     for i in range(3):
         u = fW[i] + (G0 if i == 2 else 0.0)
-        p_d = _step(fb, fa, fz, st, F_POS + i, u)
-        v_d = _step(fb, fa, fz, st, F_VEL + i, u)
-        a_d = _step(fb, fa, fz, st, F_ACC + i, u)
+        p_d = _step(fb, fa, fz, st, wb, F_POS + i, u)
+        v_d = _step(fb, fa, fz, st, wb, F_VEL + i, u)
+        a_d = _step(fb, fa, fz, st, wb, F_ACC + i, u)
         p, v, a, clamped = limit_axis(
             st[S_P + i], st[S_V + i], st[S_A + i], p_d, v_d, a_d,
             prm[P_POS + i], prm[P_VEL + i], prm[P_ACC + i], prm[P_JERK + i],
