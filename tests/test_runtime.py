@@ -463,3 +463,31 @@ def test_a_limit_tightened_while_the_gantry_moves_is_reached_by_braking_never_a_
     new = tight.gantry.limits
     assert np.all(np.abs(r[-500:, 0:3]) <= np.array(new.position_m) * 1.0001)
     assert np.all(np.abs(r[-500:, 3:6]) <= np.array(new.velocity_m_s) * 1.0001 + 1e-9)
+
+
+def test_a_sustained_forger_on_the_real_stream_never_steers_the_drives():
+    """After each real command a forger sends one a seq ahead on the real stream id: the
+    follower sees two writers, follows neither (the drives brake and hold), and follows the
+    real producer again once the forger stops."""
+    drv = DriveController(default_config(), DRV)
+    t, real = 0.0, 0
+    for _ in range(100):
+        assert drv.on_command(command(real), t, 0) is not None
+        real += 1
+        t += DT
+    steered = 0
+    for _ in range(3000):
+        a = drv.on_command(command(real), t, 0)
+        f = drv.on_command(command(drv.follower.last_seq + 1, p=(0.9, 0, 0), Om=(3.0, 0, 0)), t, 0)
+        steered += f is not None
+        real += 1
+        h = drv.watchdog(t, 0)
+        t += DT
+    assert drv.follower.counters["conflicts"] >= 1
+    assert steered < 20  # a few before the second resync names the conflict
+    assert drv.holding and abs(drv.s.p[0]) < 0.05 and np.abs(drv.s.Omega).max() < 0.2
+    for _ in range(400):  # the forger is gone
+        a = drv.on_command(command(real), t, 0)
+        real += 1
+        t += DT
+    assert a is not None and not drv.follower.conflict and h is not None

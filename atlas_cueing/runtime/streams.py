@@ -13,6 +13,11 @@ a ``seq`` counting from 0 (``atlas_cueing.messages``). A consumer follows one st
   followed stream resyncs at whatever seq comes next. A smaller forged jump cannot jam it
   either: ``RESYNC_RUN`` consecutive messages behind the gate (the real producer, going
   on in sequence) move the gate back to them.
+* **two writers**: a second resync within ``CONFLICT_WINDOW_S`` means two producers write
+  the one stream (a forger keeps sending seqs just ahead of the real one). Such a stream is
+  not followed at all (the drives then brake and hold: safe) until ``CLEAR_RUN``
+  consecutive, in-sequence messages say a single writer is left. Authentication of the
+  writers (zenoh access control) is what keeps a forger off the stream in the first place.
 * **rate**: a token bucket admits at most ``rate_hz`` a second sustained, ``burst`` at once;
   a flood is refused and counted.
 """
@@ -26,6 +31,10 @@ from ..messages import Header
 
 #: Consecutive in-sequence messages behind the gate that move it back to them.
 RESYNC_RUN = 3
+#: Two resyncs this close [s]: two writers on one stream.
+CONFLICT_WINDOW_S = 1.0
+#: Consecutive in-sequence messages that end a conflict (one writer left).
+CLEAR_RUN = 200
 
 
 class TokenBucket:
@@ -63,6 +72,10 @@ class StreamFollower:
     counters: collections.Counter = field(default_factory=collections.Counter)
     _behind_seq: int = -2
     _behind_run: int = 0
+    _last_resync: float = float("-inf")
+    conflict: bool = False
+    _conflict_seq: int = -2
+    _conflict_run: int = 0
 
     def __post_init__(self) -> None:
         self.bucket = TokenBucket(self.rate_hz, self.burst)
@@ -82,6 +95,15 @@ class StreamFollower:
             self.stream_id, self.last_seq, self.last_seen = h.stream_id, h.seq, now
             self.new_streams += 1
             return True
+        if self.conflict:
+            self._conflict_run = self._conflict_run + 1 if h.seq == self._conflict_seq + 1 else 0
+            self._conflict_seq = h.seq
+            if self._conflict_run < CLEAR_RUN:
+                self.counters["conflict"] += 1
+                return False
+            self.conflict = False  # one writer again: follow it
+            self.last_seq, self.last_seen, self._behind_run = h.seq, now, 0
+            return self.bucket.take(now)
         if h.seq <= self.last_seq:
             self._behind_run = self._behind_run + 1 if h.seq == self._behind_seq + 1 else 1
             self._behind_seq = h.seq
@@ -91,6 +113,11 @@ class StreamFollower:
             # the producer goes on in sequence behind a seq it never sent: back to it
             self.counters["resync"] += 1
             self._behind_run = 0
+            if now - self._last_resync < CONFLICT_WINDOW_S:
+                self.conflict, self._conflict_seq, self._conflict_run = True, h.seq, 0
+                self.counters["conflicts"] += 1
+                return False
+            self._last_resync = now
             self.last_seq, self.last_seen = h.seq, now
             return self.bucket.take(now)
         if h.seq > self.last_seq + self.max_jump and not self.silent(now):
@@ -102,5 +129,4 @@ class StreamFollower:
         if h.seq > self.last_seq + 1:
             self.gaps += h.seq - self.last_seq - 1
         self.last_seq, self.last_seen = h.seq, now
-        self._behind_run = 0
         return True
