@@ -128,6 +128,9 @@ class MachineEnvelope(_Model):
 
     #: The API may listen on a host other than loopback (an install decision; the API cannot set it).
     allow_remote_api: bool = False
+    #: Zenoh may listen on, and the FlightGear bridge receive on, an address other than
+    #: loopback (a deployment across hosts: an install decision; the API cannot set it).
+    allow_remote_network: bool = False
     #: Extra absolute directories where ``api.token_file`` and ``source.replay_file`` may live.
     data_dirs: list[str] = Field(default_factory=list)
     gantry: GantryEnvelope
@@ -320,6 +323,17 @@ def path_problem(field: str, value: str, roots: Iterable[Path]) -> str | None:
     return None
 
 
+def _endpoint_host(endpoint: str | None) -> str | None:
+    """The host of ``tcp/127.0.0.1:7447``, ``tls/[::1]:7447`` or ``127.0.0.1:5500``."""
+    if not endpoint:
+        return None
+    addr = endpoint.split("/", 1)[1] if "/" in endpoint else endpoint
+    addr = addr.split("#", 1)[0]
+    if addr.startswith("["):
+        return addr[1:addr.find("]")] if "]" in addr else addr
+    return addr.rsplit(":", 1)[0] if ":" in addr else addr
+
+
 def confinement_problems(cfg: PlatformConfig, env: MachineEnvelope) -> list[tuple[str, str]]:
     """Paths outside the install's directories and a non-loopback API host without the
     opt-in; empty for an envelope not bound to an install (:meth:`MachineEnvelope.confined`)."""
@@ -329,6 +343,13 @@ def confinement_problems(cfg: PlatformConfig, env: MachineEnvelope) -> list[tupl
     if not env.allow_remote_api and not is_loopback_host(cfg.api.host):
         out.append(("api.host", f"{cfg.api.host!r} is not loopback (127.0.0.0/8, ::1, localhost); a remote API "
                                 "needs allow_remote_api: true in the envelope file or --allow-remote-api"))
+    if not env.allow_remote_network:
+        listens = [("zenoh.listen", e) for e in cfg.zenoh.listen] + [("source.udp_listen", cfg.source.udp_listen)]
+        for field, endpoint in listens:
+            host = _endpoint_host(endpoint)
+            if host is not None and not is_loopback_host(host):
+                out.append((field, f"{endpoint!r} listens beyond loopback; a deployment across hosts needs "
+                                   "allow_remote_network: true in the envelope file"))
     for field, value in (("api.token_file", cfg.api.token_file), ("source.replay_file", cfg.source.replay_file)):
         if value is not None:
             why = path_problem(field, value, env.roots)

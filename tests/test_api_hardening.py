@@ -327,3 +327,17 @@ def test_a_deeply_nested_estop_body_still_engages_the_estop(api, body):
     r = api.client.post("/api/v1/safety/estop", content=body, headers={**AUTH, "Content-Type": "application/json"})
     assert r.status_code == 200, r.text
     assert api.client.get("/healthz").json()["estop"] is True
+
+
+@pytest.mark.parametrize(("section", "body", "field"), [
+    ("zenoh", {"listen": ["tcp/0.0.0.0:7447"]}, "zenoh.listen"),
+    ("zenoh", {"listen": ["tcp/[::]:7447"]}, "zenoh.listen"),
+    ("source", {"udp_listen": "0.0.0.0:5500"}, "source.udp_listen")])
+def test_listening_beyond_loopback_needs_the_install_opt_in(api, section, body, field):
+    r = api.client.patch(f"/api/v1/config/{section}", json=body, headers=AUTH)
+    assert_refused(r, field, "loopback")
+
+
+def test_loopback_listening_is_accepted(api):
+    r = api.client.patch("/api/v1/config/zenoh", json={"listen": ["tcp/127.0.0.1:7448"]}, headers=AUTH)
+    assert r.status_code == 200, r.text

@@ -14,6 +14,10 @@
 # this set here (or `--allow-remote-api` on the command line). The API itself cannot set it.
 allow_remote_api: false
 
+# Zenoh may listen (zenoh.listen), and the FlightGear bridge receive (source.udp_listen), on
+# an address other than loopback only with this set here: a deployment across hosts.
+allow_remote_network: false
+
 # Absolute directories, besides the state directory, the config file's directory, the user
 # data directory ($XDG_DATA_HOME/atlas-cueing, default ~/.local/share/atlas-cueing), the
 # package data and the repository's configs/, where api.token_file and source.replay_file
