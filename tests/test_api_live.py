@@ -70,8 +70,8 @@ def pitch_deg(cmds) -> np.ndarray:
     return np.degrees(np.arcsin(np.clip(-R[:, 2, 0], -1, 1)))
 
 
-def start_live(tmp_path, pid, n_extra: int = 1):
-    cfg, cfg_path = make_config(tmp_path, pid)
+def start_live(tmp_path, pid, n_extra: int = 1, **sections):
+    cfg, cfg_path = make_config(tmp_path, pid, **sections)
     port = free_ports(1)[0]
     mesh = Mesh(3 + n_extra, cfg_path, tmp_path)
     mesh.serve("api", "--api-port", str(port))
@@ -115,7 +115,10 @@ def test_a_patch_reaches_the_running_cueing_stage_and_changes_its_output(tmp_pat
 def test_six_live_patches_in_a_flight_give_no_hold_and_no_jerk_beyond_the_limits(tmp_path, pid):
     """Judged where it matters, on the actuator stream: the filter design of every retune
     runs beside the control loop, never in its way."""
-    cfg, _cfg_path, mesh, url = start_live(tmp_path, pid)
+    # a drive watchdog of 150 ms: the filter design of a retune takes 150-450 ms, so a design
+    # in the control path holds the drives; a scheduling hiccup of a loaded 2-core machine
+    # (the jitter that issue 11's ride-through is for) does not
+    cfg, _cfg_path, mesh, url = start_live(tmp_path, pid, stages={"command_timeout_ms": 150.0})
     k_act = keys.key(pid, keys.ACTUATOR_COMMAND)
     try:
         s, col = mesh.watch(cfg, {"api", "kinematics", "cueing"})
@@ -209,12 +212,12 @@ def test_kill_9_during_a_loop_of_writes_never_tears_the_file(tmp_path, pid):
     try:
         p = mesh.serve("api", "--api-port", str(port))
         wait_for(lambda: _up(url), 60, "the api")
-        stop_at = time.monotonic() + random.uniform(1.5, 3.0)
+        kill_after = random.randint(8, 20)  # acknowledged writes (a count, not a time: load cannot starve it)
         with httpx.Client(base_url=url, headers=AUTH, timeout=5) as c:
             k = 0
             try:
                 while True:
-                    if time.monotonic() > stop_at and k % 3 == 1:
+                    if len(acked) >= kill_after and k % 3 == 1:
                         os.kill(p.pid, signal.SIGKILL)
                     r = c.patch("/api/v1/config/gantry", json={"track_wn_rad_s": 4.0 + (k % 50) * 0.1})
                     if r.status_code == 200:

@@ -75,14 +75,23 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
         mesh.close()
     assert states, mesh.log_text()
     live = [c for c in motion if not c.flags & F_STALE_SOURCE]
-    # commands at the control rate, on the control-time grid, none lost
-    assert [c.header.seq for c in motion] == list(range(motion[0].header.seq, motion[0].header.seq + len(motion)))
-    np.testing.assert_allclose(np.diff([c.t_s for c in motion]), DT, atol=1e-9)
+    # commands at the control rate, on the control-time grid: one a tick (this subscriber may
+    # miss one under load: the publisher drops rather than blocks; the seq says so)
+    seq = np.array([c.header.seq for c in motion])
+    assert np.all(np.diff(seq) >= 1) and len(motion) >= 0.995 * (seq[-1] - seq[0] + 1)
+    np.testing.assert_allclose(np.diff([c.t_s for c in motion]), np.diff(seq) * DT, atol=1e-9)
     # the live stage computed exactly what the core computes from the same input, pushed
-    # when it arrived (source_seq + 1 samples before each tick)
-    pushed = np.array([c.source_seq + 1 for c in live])
-    ref = stream(cfg, recording_of(states), pushed_by_tick=pushed, n_ticks=len(live))
-    np.testing.assert_allclose(motion_rows(live), ref[:, 1:], rtol=0, atol=1e-9)
+    # when it arrived (source_seq + 1 samples before each tick); judged up to the first
+    # message this subscriber missed (the reference needs every input and every tick)
+    vseq = np.array([v.header.seq for v in states])
+    n_states = int(np.flatnonzero(np.diff(vseq) != 1)[0]) + 1 if np.any(np.diff(vseq) != 1) else len(states)
+    lseq = np.array([c.header.seq for c in live])
+    n_ticks = int(np.flatnonzero(np.diff(lseq) != 1)[0]) + 1 if np.any(np.diff(lseq) != 1) else len(live)
+    n_ticks = next((k for k, c in enumerate(live[:n_ticks]) if c.source_seq + 1 > n_states), n_ticks)
+    assert n_ticks >= 2000, (n_ticks, n_states)  # at least 2 s of flight judged exactly
+    pushed = np.array([c.source_seq + 1 for c in live[:n_ticks]])
+    ref = stream(cfg, recording_of(states[:n_states]), pushed_by_tick=pushed, n_ticks=n_ticks)
+    np.testing.assert_allclose(motion_rows(live[:n_ticks]), ref[:, 1:], rtol=0, atol=1e-9)
     # the drives got those commands through the drive-side check unchanged, but for those it
     # had to smooth (the first ones: the drives start at rest while the turn is already
     # running; and steps of angular acceleration the jitter of live input makes, beyond the
