@@ -87,12 +87,20 @@ def test_a_patch_reaches_the_running_cueing_stage_and_changes_its_output(tmp_pat
         wait_for(lambda: _up(url), 30, "the api to answer")
         veh = Vehicle(s, pid)
         veh.start()
-        time.sleep(6.5)  # the cockpit pitches up at 3 deg/s towards atan(0.3)
-        before = col.get(keys.key(pid, keys.MOTION_COMMAND))
+        k_motion = keys.key(pid, keys.MOTION_COMMAND)
+
+        def pitch_now() -> float:
+            m = col.get(k_motion)
+            return float(pitch_deg(m[-1:])[0]) if m else 0.0
+
+        # the cockpit pitches up at 3 deg/s towards atan(0.3) = 16.7 deg
+        wait_for(lambda: pitch_now() > 9.0, 60, "the cockpit to pitch up")
+        before = col.get(k_motion)
         r = httpx.patch(url + "/api/v1/config/cueing", json={"tilt": {"gain": 0.0}}, headers=AUTH)
         assert r.status_code == 200, r.text
         wait_for(lambda: col.status.get("cueing", {}).get("config_revision") == 2, 30, "cueing on revision 2")
-        time.sleep(4.0)
+        top = pitch_deg(before[-1:])[0]
+        wait_for(lambda: pitch_now() < top - 8.5, 60, "the cockpit to level again")
         veh.stop.set()
         motion = col.get(keys.key(pid, keys.MOTION_COMMAND))
         status = httpx.get(url + "/api/v1/status").json()
