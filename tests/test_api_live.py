@@ -187,10 +187,16 @@ def test_estop_brings_everything_to_rest_and_release_resumes(tmp_path, pid):
         assert httpx.post(url + "/api/v1/safety/estop", json={"reason": "test"}).status_code == 401
         r = httpx.post(url + "/api/v1/safety/estop", json={"reason": "test"}, headers=AUTH)
         assert r.status_code == 200
-        time.sleep(3.0)
+        n_stop = lambda: sum(1 for a in col.get(k_act) if a.flags & F_ESTOP)  # noqa: E731
+        wait_for(lambda: n_stop() > 2500 and col.status.get("cueing", {}).get("estop")
+                 and col.status.get("kinematics", {}).get("estop"), 60, "2.5 s of e-stop, seen by every stage")
         status = httpx.get(url + "/api/v1/status").json()
         httpx.post(url + "/api/v1/safety/release", headers=AUTH)
-        time.sleep(2.0)
+        n_at_release = len(col.get(k_act))
+        wait_for(lambda: len(col.get(k_act)) > n_at_release + 300
+                 and not any(a.flags & F_ESTOP for a in col.get(k_act)[-200:])
+                 and not any(m.flags & F_ESTOP for m in col.get(keys.key(pid, keys.MOTION_COMMAND))[-200:]),
+                 60, "commands after the release")
         veh.stop.set()
         act = col.get(keys.key(pid, keys.ACTUATOR_COMMAND))
         motion = col.get(keys.key(pid, keys.MOTION_COMMAND))
@@ -204,8 +210,9 @@ def test_estop_brings_everything_to_rest_and_release_resumes(tmp_path, pid):
     w = np.array([a.wheel_speed for a in act])
     lim = cfg.gantry.limits
     assert np.abs(v[stopped[0]]).max() > 1e-3  # it was moving when the e-stop came
-    assert np.all(np.abs(np.diff(v, axis=0)) <= np.array(lim.acceleration_m_s2) * DT * (1 + 1e-6))
-    assert np.all(np.abs(np.diff(w, axis=0)) <= cfg.drives.max_wheel_accel_rad_s2 * DT * (1 + 1e-6))
+    ticks = np.maximum(np.diff([a.header.seq for a in act]), 1)[:, None]  # > 1 where this subscriber missed one
+    assert np.all(np.abs(np.diff(v, axis=0)) / ticks <= np.array(lim.acceleration_m_s2) * DT * (1 + 1e-6))
+    assert np.all(np.abs(np.diff(w, axis=0)) / ticks <= cfg.drives.max_wheel_accel_rad_s2 * DT * (1 + 1e-6))
     held = stopped[-500:]
     assert np.abs(v[held]).max() < 1e-6 and np.abs(w[held]).max() < 1e-6  # at rest, holding
     assert not np.any(flags[-200:] & F_ESTOP) and not any(m.flags & F_ESTOP for m in motion[-200:])  # released
