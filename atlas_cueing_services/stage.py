@@ -141,12 +141,39 @@ class Stage:
         """Apply a validated new config live (subclasses; the default has nothing to do)."""
 
     def _on_safety_sample(self, sample: zenoh.Sample) -> None:
+        """An e-stop message. Engaging is taken from anyone, at once (fail safe); a release
+        only once every answer to a query of the e-stop state agrees (the api stage persists
+        it and answers it): a message from a stranger cannot release an e-stop the operator
+        engaged. (Access control on the zenoh network is what keeps strangers off it.)"""
         try:
             st = json.loads(sample.payload.to_bytes())
-            on, reason = bool(st["estop"]), str(st.get("reason", ""))
-        except (ValueError, KeyError, TypeError) as err:
+            on, reason = st["estop"], str(st.get("reason", ""))
+            if not isinstance(on, bool):
+                raise TypeError(f"estop must be true or false, got {on!r}")
+        except (ValueError, KeyError, TypeError, RecursionError) as err:
             self.error("safety_refused", f"unreadable e-stop message: {err}")
             return
+        if on:
+            self._set_estop(True, reason)
+        elif self.estop:
+            threading.Thread(target=self._confirm_release, args=(reason,), daemon=True).start()
+
+    def _confirm_release(self, reason: str) -> None:
+        assert self.session is not None
+        answers: list[bool] = []
+        try:
+            for r in self.session.get(keys.key(self.pid, keys.ESTOP), timeout=1.0):
+                if r.ok is not None:
+                    answers.append(json.loads(r.ok.payload.to_bytes())["estop"] is not False)
+        except (zenoh.ZError, ValueError, KeyError, TypeError) as err:
+            self.error("safety_refused", f"e-stop release not confirmed: {err}")
+            return
+        if not answers or any(answers):
+            self.error("safety_refused", "e-stop release refused: the e-stop state does not say released")
+            return
+        self._set_estop(False, reason)
+
+    def _set_estop(self, on: bool, reason: str) -> None:
         if on != self.estop:
             self.log.warning("E-STOP %s%s", "ENGAGED" if on else "released", f": {reason}" if reason else "")
         self.estop, self.estop_reason = on, reason

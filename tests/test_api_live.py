@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import random
 import signal
@@ -191,6 +192,12 @@ def test_estop_brings_everything_to_rest_and_release_resumes(tmp_path, pid):
         wait_for(lambda: n_stop() > 2500 and col.status.get("cueing", {}).get("estop")
                  and col.status.get("kinematics", {}).get("estop"), 60, "2.5 s of e-stop, seen by every stage")
         status = httpx.get(url + "/api/v1/status").json()
+        # a stranger on the zenoh network says "released": nobody releases
+        s.put(keys.key(pid, keys.ESTOP), json.dumps({"estop": False, "reason": "forged"}))
+        refused = lambda st: st.get("counters", {}).get("safety_refused", 0) >= 1  # noqa: E731
+        wait_for(lambda: refused(col.status.get("cueing", {})) and refused(col.status.get("kinematics", {})), 30,
+                 "the forged release refused by both stages")
+        assert col.status["cueing"]["estop"] and col.status["kinematics"]["estop"]
         httpx.post(url + "/api/v1/safety/release", headers=AUTH)
         n_at_release = len(col.get(k_act))
         wait_for(lambda: len(col.get(k_act)) > n_at_release + 300
