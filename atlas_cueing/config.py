@@ -318,6 +318,16 @@ class PlatformConfig(_Model):
     api: ApiConfig = Field(default_factory=ApiConfig)
 
     @model_validator(mode="after")
+    def _timeouts_span_ticks(self) -> PlatformConfig:
+        period_ms = 1000.0 / self.rates.control_hz
+        if self.stages.command_timeout_ms < 3 * period_ms:
+            raise ValueError(
+                f"stages.command_timeout_ms: {self.stages.command_timeout_ms:g} ms is less than three control "
+                f"periods ({3 * period_ms:g} ms at rates.control_hz={self.rates.control_hz:g}): one late command "
+                "would brake the drives")
+        return self
+
+    @model_validator(mode="after")
     def _filters_below_nyquist(self) -> PlatformConfig:
         nyq = math.pi * self.rates.control_hz  # [rad/s]
         c = self.cueing

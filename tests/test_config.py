@@ -113,3 +113,15 @@ def test_cli_refuses_unreadable_and_non_yaml(tmp_path: Path):
     p.write_text("geometry: [unclosed\n")
     r = run_cli("kinematics", "report", str(p))
     assert r.returncode == 2 and "not valid YAML" in r.stderr
+
+
+def test_a_drive_watchdog_shorter_than_three_control_periods_is_refused():
+    from atlas_cueing.config import default_config
+
+    data = default_config().model_dump(mode="json")
+    data["rates"]["control_hz"] = 100
+    data["stages"]["command_timeout_ms"] = 20
+    with pytest.raises(ConfigError, match="command_timeout_ms"):
+        parse_config(data)
+    data["stages"]["command_timeout_ms"] = 30
+    parse_config(data)

@@ -102,7 +102,7 @@ def test_problems_name_the_dotted_field_and_the_bound():
     ({"conditioning__process_noise_rate": 1e300}, "conditioning.process_noise_rate"),
     ({"geometry__ring__rz": 1e-9}, "geometry.ring.rz"),
     ({"geometry__ring__r1x": 100.0}, "geometry.ring (sphere radius"),
-    ({"rates__control_hz": 10.0}, "rates.control_hz"),
+    ({"rates__control_hz": 80.0}, "rates.control_hz"),
 ])
 def test_validated_and_with_section_refuse_by_default(change, field):
     """``envelope`` None is the embedded default envelope: the stages check it too."""
