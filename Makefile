@@ -21,9 +21,9 @@ run: $(BIN)/atlas-cueing
 test: $(BIN)/atlas-cueing
 	$(BIN)/python -m pytest -q
 
-# Everything but the tests that start stage processes (about a minute).
+# Everything but the tests that start stage processes, on both cores (under a minute).
 test-fast: $(BIN)/atlas-cueing
-	$(BIN)/python -m pytest -q -m "not process"
+	$(BIN)/python -m pytest -q -m "not process" -n 2
 
 lint: $(BIN)/atlas-cueing
 	$(BIN)/ruff check atlas_cueing atlas_cueing_services tests examples tools
