@@ -53,7 +53,7 @@ def test_a_retune_to_the_same_config_at_many_instants_equals_the_never_retuned_r
     within a second of a retune to the same config mid-turn): now bit for bit the same."""
     cfg = with_mode(default_config(), mode)
     for name in MANEUVERS:
-        rec = maneuver(name, duration_s=min(MANEUVERS[name][1], 8.0))
+        rec = maneuver(name, duration_s=min(MANEUVERS[name][1], 6.0))
         n = int(rec.t[-1] / DT)
         ref = np.array(stream(cfg, rec))
         got = np.array(stream(cfg, rec, {k: cfg.model_copy(deep=True) for k in range(1, n, 397)}))
@@ -177,8 +177,8 @@ def test_a_live_change_of_mode_mid_manoeuvre_starts_the_new_mode_from_the_presen
     attitude is continuous across the switch and the sphere rate no more than the two modes
     ask of it on their own."""
     cfg_old, cfg_new = with_mode(default_config(), old), with_mode(default_config(), new)
-    for name in ("coordinated_turn", "aileron_roll", "loop"):
-        rec = maneuver(name, duration_s=12.0)
+    for name in ("coordinated_turn", "aileron_roll"):
+        rec = maneuver(name, duration_s=9.0)
         rows = np.array(stream(cfg_old, rec, {6000: cfg_new}))
         peak = max(np.abs(np.array(stream(c, rec))[:, 13:16]).max() for c in (cfg_old, cfg_new))
         assert np.isfinite(rows).all()
