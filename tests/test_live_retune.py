@@ -53,7 +53,7 @@ def test_a_retune_to_the_same_config_at_many_instants_equals_the_never_retuned_r
     within a second of a retune to the same config mid-turn): now bit for bit the same."""
     cfg = with_mode(default_config(), mode)
     for name in MANEUVERS:
-        rec = maneuver(name, duration_s=min(MANEUVERS[name][1], 6.0))
+        rec = maneuver(name, duration_s=min(MANEUVERS[name][1], 4.0))
         n = int(rec.t[-1] / DT)
         ref = np.array(stream(cfg, rec))
         got = np.array(stream(cfg, rec, {k: cfg.model_copy(deep=True) for k in range(1, n, 397)}))

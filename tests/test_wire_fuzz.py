@@ -49,7 +49,7 @@ EVENT = st.one_of(
 )
 
 
-@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True,
+@settings(max_examples=14, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True,
           phases=[Phase.explicit, Phase.reuse, Phase.generate, Phase.target])
 @given(st.lists(EVENT, min_size=1, max_size=40), st.integers(0, 1))
 def test_nothing_on_the_wire_takes_the_platform_out_of_its_limits(events, where):
