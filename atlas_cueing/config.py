@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, TypeVar
 
 import numpy as np
 import yaml
@@ -354,14 +354,23 @@ def format_validation_error(err: ValidationError) -> str:
     return "\n".join(lines)
 
 
-def parse_config(data: Any, source: str = "config") -> PlatformConfig:
-    """Validate a decoded mapping (from YAML or JSON) into a :class:`PlatformConfig`."""
+M = TypeVar("M", bound=BaseModel)
+
+
+def parse_model(model: type[M], data: Any, source: str, what: str) -> M:
+    """Validate a decoded mapping (from YAML or JSON) into ``model``; a :class:`ConfigError`
+    naming ``source``, the field and the reason otherwise."""
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: expected a mapping at the top level, got {type(data).__name__}")
     try:
-        return PlatformConfig.model_validate(data)
+        return model.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(f"{source}: invalid config\n{format_validation_error(err)}") from None
+        raise ConfigError(f"{source}: invalid {what}\n{format_validation_error(err)}") from None
+
+
+def parse_config(data: Any, source: str = "config") -> PlatformConfig:
+    """Validate a decoded mapping (from YAML or JSON) into a :class:`PlatformConfig`."""
+    return parse_model(PlatformConfig, data, source, "config")
 
 
 #: Sections a running stage takes on live; the rest apply when the stage restarts.

@@ -28,9 +28,9 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, PrivateAttr, model_validator
 
-from .config import ConfigError, PlatformConfig, format_validation_error
+from .config import ConfigError, PlatformConfig, parse_model
 
 ENVELOPE_ENV = "ATLAS_CUEING_ENVELOPE"
 DEFAULT_ENVELOPE_PATH = Path(__file__).with_name("data") / "envelope.yaml"
@@ -362,12 +362,7 @@ def confinement_problems(cfg: PlatformConfig, env: MachineEnvelope) -> list[tupl
 
 
 def parse_envelope(data: Any, source: str = "envelope") -> MachineEnvelope:
-    if not isinstance(data, dict):
-        raise ConfigError(f"{source}: expected a mapping at the top level, got {type(data).__name__}")
-    try:
-        return MachineEnvelope.model_validate(data)
-    except ValidationError as err:
-        raise ConfigError(f"{source}: invalid machine envelope\n{format_validation_error(err)}") from None
+    return parse_model(MachineEnvelope, data, source, "machine envelope")
 
 
 def load_envelope(path: str | Path) -> MachineEnvelope:
