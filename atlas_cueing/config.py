@@ -269,6 +269,16 @@ class StagesConfig(_Model):
     source_timeout_ms: float = Field(default=500.0, gt=0)
     #: No valid motion command for this long: the drives brake to rest and hold.
     command_timeout_ms: float = Field(default=50.0, ge=2, le=1000)
+    #: A late motion command is ridden through: the drives play out the last command's
+    #: horizon (cueing's own prediction) for up to this long, then brake to rest and hold.
+    #: 0: no horizon is sent, the drives brake after command_timeout_ms. Capped at
+    #: command_timeout_ms (a real loss brakes no later than without it).
+    ride_through_ms: float = Field(default=40.0, ge=0, le=1000)
+
+    @property
+    def ride_through_s(self) -> float:
+        """The ride-through in force [s]: ``ride_through_ms``, at most the watchdog's timeout."""
+        return min(self.ride_through_ms, self.command_timeout_ms) * 1e-3
     #: Time to blend the input to neutral when the source goes stale [s].
     stale_blend_s: float = Field(default=1.0, gt=0)
     status_hz: float = Field(default=2.0, gt=0, le=50)
@@ -276,6 +286,9 @@ class StagesConfig(_Model):
     nice: int = Field(default=-10, ge=-20, le=19)
     #: SCHED_RR priority of the control stages (0: normal scheduling). Needs the privilege.
     realtime_priority: int = Field(default=0, ge=0, le=99)
+    #: ``run``: cueing and the drive side in one process (fused: no hop between them, the
+    #: lower latency and fewer holds) or two (split: the drive side on its own host).
+    control_process: Literal["fused", "split"] = "fused"
 
 
 class DrivesConfig(_Model):
@@ -325,6 +338,10 @@ class PlatformConfig(_Model):
                 f"stages.command_timeout_ms: {self.stages.command_timeout_ms:g} ms is less than three control "
                 f"periods ({3 * period_ms:g} ms at rates.control_hz={self.rates.control_hz:g}): one late command "
                 "would brake the drives")
+        if 0 < self.stages.ride_through_ms < 2 * period_ms:
+            raise ValueError(
+                f"stages.ride_through_ms: {self.stages.ride_through_ms:g} ms is less than two control periods "
+                f"({2 * period_ms:g} ms): give at least that, or 0 for no ride-through")
         return self
 
     @model_validator(mode="after")

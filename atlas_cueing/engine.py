@@ -18,6 +18,10 @@ from .jit import compiled
 from .kinematics import geometry_from_config
 from .washout import (
     ATTITUDE,
+    C_A,
+    C_OM,
+    C_OMD,
+    C_P,
     C_WHEELS,
     INIT_RUNNING,
     N_STATE,
@@ -55,6 +59,23 @@ def _tick(seg: np.ndarray, tau: float, u: np.ndarray, st: np.ndarray, fb: np.nda
           fz: np.ndarray, prm: np.ndarray, G: np.ndarray, out: np.ndarray) -> None:
     sample_segment(seg, tau, u, prm[P_MODE] == ATTITUDE)
     washout_tick(u[0:3], u[3:6], u[6:10], st, fb, fa, fz, prm, G, out)
+
+
+@compiled
+def _predict(seg: np.ndarray, tau: float, dt: float, step: int, u: np.ndarray, st: np.ndarray, fb: np.ndarray,
+             fa: np.ndarray, fz: np.ndarray, prm: np.ndarray, G: np.ndarray, st_w: np.ndarray, fz_w: np.ndarray,
+             row: np.ndarray, nodes: np.ndarray) -> None:
+    """The horizon: nodes[k] = (p, v, a, Omega, Omega_dot) that the tick at
+    tau + (k + 1) step dt will command if no new input comes (the ticks run ahead on the
+    input segment in force, as the live ticks would), on copies of the state: ``st`` and
+    ``fz`` are not touched."""
+    st_w[:] = st
+    fz_w[:, :] = fz
+    for k in range(nodes.shape[0]):
+        for j in range(step):
+            _tick(seg, tau + (k * step + j + 1) * dt, u, st_w, fb, fa, fz_w, prm, G, row)
+        nodes[k, 0:C_A + 3 - C_P] = row[C_P:C_A + 3]
+        nodes[k, C_A + 3 - C_P:] = row[C_OM:C_OMD + 3]
 
 
 @compiled
@@ -113,6 +134,9 @@ class CueingEngine:
         self.conditioner = InputConditioner(self.cfg.conditioning, self.dt)
         self._u = np.empty(10)
         self.out = np.zeros(self.n_out)
+        # scratch of predict(): preallocated, nothing allocated on the control path
+        self._u_w = np.empty(10)
+        self._st_w, self._fz_w, self._row_w = np.empty_like(self.st), np.empty_like(self.fz), np.empty_like(self.out)
 
     @property
     def has_input(self) -> bool:
@@ -142,6 +166,17 @@ class CueingEngine:
               self.out)
         return self.out
 
+    def predict(self, tau: float, step: int, nodes: np.ndarray) -> None:
+        """Into ``nodes`` (K, 15): what the ticks at tau + (k + 1) step dt [s] will command
+        (p, v, a, Omega, Omega_dot in W) if no new vehicle state comes, tau being the time
+        of the last tick; the engine's state is not changed (its ticks run ahead on copies)."""
+        if self._st_w.shape != self.st.shape or self._fz_w.shape != self.fz.shape:
+            self._st_w, self._fz_w = np.empty_like(self.st), np.empty_like(self.fz)
+        if self._row_w.shape != self.out.shape:
+            self._row_w = np.empty_like(self.out)
+        _predict(self.conditioner.segment, tau, self.dt, step, self._u_w, self.st, self.fb, self.fa, self.fz,
+                 self.design.prm, self.G, self._st_w, self._fz_w, self._row_w, nodes)
+
     def warm_up(self) -> None:
         """Run every compiled entry point once on a scratch engine, so that nothing compiles
         (seconds, on a cold cache) in the middle of a live run."""
@@ -151,6 +186,7 @@ class CueingEngine:
         for k in range(3):
             scratch.push(k * 0.01, np.array([0.0, 0.0, -G0]), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
             scratch.tick(k * 0.01)
+        scratch.predict(0.02, 2, np.empty((8, 15)))
         changed = self.cfg.model_copy(deep=True)
         changed.cueing.rotational.gain = [g * 0.5 for g in changed.cueing.rotational.gain]
         scratch.reconfigure(changed)

@@ -38,7 +38,11 @@ import numpy as np
 from .layout import Field, Layout
 
 MAGIC = b"AT"
-SCHEMA_VERSION = 1
+#: Version 2 added the motion command's horizon; version 1 messages are still read (the
+#: vehicle state and actuator command are the same in both; a version-1 motion command is
+#: one without a horizon).
+SCHEMA_VERSION = 2
+READ_VERSIONS = (1, 2)
 T_VEHICLE_STATE, T_MOTION_COMMAND, T_ACTUATOR_COMMAND = 1, 2, 3
 PLATFORM_ID_BYTES = 16
 MAX_WHEELS = 64
@@ -51,6 +55,12 @@ F_WHEEL_LIMITED = 4  # the drive side limited the sphere (rate, acceleration, je
 # holds: no valid motion command came for stages.command_timeout_ms, or the e-stop is engaged.
 F_HELD = 8
 F_LIMITED = 16  # the drive side limited the gantry command (beyond a limit, or tracking back to it)
+# Set by the kinematics stage on the actuator commands it plays out of the last motion
+# command's horizon while the next one is late (up to stages.ride_through_ms).
+F_RIDE_THROUGH = 32
+
+#: Setpoints in a motion command's horizon (version 2).
+HORIZON_NODES = 8
 
 #: (bit, name, meaning) of each flag, for docs/messages.md
 FLAGS: tuple[tuple[int, str, str], ...] = (
@@ -59,14 +69,18 @@ FLAGS: tuple[tuple[int, str, str], ...] = (
     (F_WHEEL_LIMITED, "WHEEL_LIMITED", "set by the kinematics stage when it limited the sphere's motion: its "
      "rate, acceleration or jerk, or a wheel's speed or acceleration"),
     (F_HELD, "HELD", "set by the kinematics stage while it brakes to rest and holds: no valid motion command "
-     "for `stages.command_timeout_ms`, or the e-stop engaged"),
+     "for `stages.ride_through_ms` (or `stages.command_timeout_ms` without a horizon), or the e-stop engaged"),
+    (F_LIMITED, "LIMITED", "set by the kinematics stage when it limited the gantry command (beyond a limit, or "
+     "tracking back to it)"),
+    (F_RIDE_THROUGH, "RIDE_THROUGH", "set by the kinematics stage on the commands it plays out of the last motion "
+     "command's horizon while the next is late (at most `stages.ride_through_ms`)"),
 )
 
 # -- the tables ---------------------------------------------------------------------------------
 
 HEADER_TABLE = Layout("header", [
     Field("magic", 2, type="char", doc='magic `"AT"`'),
-    Field("version", type="u8", doc="schema version (1)"),
+    Field("version", type="u8", doc="schema version (2; 1 is still read)"),
     Field("type", type="u8", doc="message type: 1 vehicle state, 2 motion command, 3 actuator command"),
     Field("platform_id", PLATFORM_ID_BYTES, type="char", doc="platform id, ASCII, NUL padded"),
     Field("stream_id", type="u32", doc="stream id: random per publisher start (a restart is a new stream)"),
@@ -105,13 +119,31 @@ VEHICLE_TABLE = Layout("vehicle state", [
     Field("q_NB", 4, "", "q_NB: attitude, scalar first", column="q", suffixes="wxyz"),
 ])
 
-MOTION_TABLE = Layout("motion command", [
+#: One setpoint of a motion command's horizon: what cueing will command at that time if no
+#: new vehicle state comes (its own ticks run ahead on the input it has).
+HORIZON_NODE = Layout("horizon node", [
+    Field("p", 3, "m", "gantry position in W"),
+    Field("v", 3, "m/s", "gantry velocity"),
+    Field("a", 3, "m/s^2", "gantry acceleration"),
+    Field("Omega", 3, "rad/s", "sphere angular velocity in W"),
+    Field("Omega_dot", 3, "rad/s^2", "sphere angular acceleration in W"),
+])
+
+_MOTION_V1 = [
     *_SOURCE,
     Field("t_s", unit="s", doc="t: control time (on the control grid)"),
     *COMMAND_ROW.fixed,
     *_COUNTS,
-    *COMMAND_ROW.tail,
-])
+]
+_HORIZON = [
+    Field("horizon_t0_s", unit="s", doc="horizon: control time its setpoints count from"),
+    Field("horizon_step_s", unit="s", doc="horizon step h; 0: no horizon (node k is at t0 + (k + 1) h)"),
+    Field("horizon", HORIZON_NODES * HORIZON_NODE.size, doc=f"horizon: {HORIZON_NODES} setpoints of "
+          f"(p[3] m, v[3] m/s, a[3] m/s^2, Omega[3] rad/s, Omega_dot[3] rad/s^2) in W", column="h"),
+]
+MOTION_TABLE_V1 = Layout("motion command (version 1)", [*_MOTION_V1, *COMMAND_ROW.tail])
+MOTION_TABLE = Layout("motion command", [*_MOTION_V1, *_HORIZON, *COMMAND_ROW.tail])
+NO_HORIZON: tuple[float, ...] = (0.0,) * (HORIZON_NODES * HORIZON_NODE.size)
 
 ACTUATOR_TABLE = Layout("actuator command", [
     *_SOURCE,
@@ -133,11 +165,13 @@ ACTUATOR_BODY = struct.Struct(ACTUATOR_TABLE.struct_format())
 #: field in table order.
 CSV_LEAD = ("t_s", "source_seq", "flags")
 _DERIVED = ("n", "reserved")  # on the wire, not attributes: the wheel count and a zero
+_NOT_RECORDED = ("horizon_t0_s", "horizon_step_s", "horizon")  # a prediction, not what was commanded
 
 
 def csv_fields(table: Layout) -> tuple[str, ...]:
     lead = tuple(k for k in CSV_LEAD if k in table)
-    return lead + tuple(f.name for f in table.fields if f.type == "f64" and f.name not in lead)
+    return lead + tuple(f.name for f in table.fields if f.type == "f64" and f.name not in lead
+                        and f.name not in _NOT_RECORDED)
 
 
 class DecodeError(ValueError):
@@ -263,14 +297,18 @@ def _finite(name: str, values) -> None:
             raise DecodeError(f"{name}: non-finite value {v}")
 
 
+def _version_error(version: int) -> DecodeError:
+    return DecodeError(f"schema version {version}, this build reads versions {', '.join(map(str, READ_VERSIONS))}")
+
+
 def _decode_header(buf: bytes, expect_type: int, min_len: int) -> Header:
     if len(buf) < HEADER.size:
         raise DecodeError(f"payload of {len(buf)} bytes is shorter than the {HEADER.size}-byte header")
     magic, version, mtype, pid, stream_id, seq, stamp = HEADER.unpack_from(buf, 0)
     if magic != MAGIC:
         raise DecodeError(f"bad magic {magic!r} (expected {MAGIC!r})")
-    if version != SCHEMA_VERSION:
-        raise DecodeError(f"schema version {version}, this build reads version {SCHEMA_VERSION}")
+    if version not in READ_VERSIONS:
+        raise _version_error(version)
     if mtype != expect_type:
         raise DecodeError(f"message type {mtype}, expected {expect_type}")
     if len(buf) < min_len:
@@ -286,13 +324,14 @@ def message_type(buf: bytes) -> int:
     """The type byte of a payload (after checking magic and version)."""
     if len(buf) < HEADER.size or buf[:2] != MAGIC:
         raise DecodeError("not an atlas-cueing message")
-    if buf[2] != SCHEMA_VERSION:
-        raise DecodeError(f"schema version {buf[2]}, this build reads version {SCHEMA_VERSION}")
+    if buf[2] not in READ_VERSIONS:
+        raise _version_error(buf[2])
     return buf[3]
 
 
 _VEHICLE = _Codec(VEHICLE_TABLE, "vehicle state")
 _MOTION = _Codec(MOTION_TABLE, "motion command")
+_MOTION_1 = _Codec(MOTION_TABLE_V1, "motion command (version 1)")
 _ACTUATOR = _Codec(ACTUATOR_TABLE, "actuator command")
 
 
@@ -353,6 +392,9 @@ class MotionCommand:
     Omega: tuple
     Omega_dot: tuple
     flags: int = 0
+    horizon_t0_s: float = 0.0
+    horizon_step_s: float = 0.0
+    horizon: tuple = NO_HORIZON
     wheels: tuple = field(default_factory=tuple)
 
     @staticmethod
@@ -364,15 +406,32 @@ class MotionCommand:
 
     @classmethod
     def decode(cls, buf: bytes) -> MotionCommand:
-        h = _decode_header(buf, cls.TYPE, cls.size(0))
-        return cls(h, **_MOTION.decode(buf))
+        codec = _MOTION_1 if len(buf) > 2 and buf[2] == 1 else _MOTION
+        h = _decode_header(buf, cls.TYPE, codec.size(0))
+        fields = codec.decode(buf)
+        if fields.get("horizon_step_s", 0.0) < 0.0:
+            raise DecodeError(f"motion command: horizon step {fields['horizon_step_s']} s is negative")
+        return cls(h, **fields)
+
+    def horizon_nodes(self) -> np.ndarray | None:
+        """The horizon as (k, control time [s], p[3], v[3], a[3], Omega[3], Omega_dot[3])
+        rows, or None when the command has none."""
+        if self.horizon_step_s <= 0.0:
+            return None
+        nodes = np.empty((HORIZON_NODES, 1 + HORIZON_NODE.size))
+        nodes[:, 0] = self.horizon_t0_s + self.horizon_step_s * np.arange(1, HORIZON_NODES + 1)
+        nodes[:, 1:] = np.asarray(self.horizon).reshape(HORIZON_NODES, HORIZON_NODE.size)
+        return nodes
 
     @classmethod
     def from_row(cls, header: Header, source_seq: int, source_stamp_ns: int, t_s: float, row: np.ndarray,
-                 flags: int = 0) -> MotionCommand:
-        """From an engine command row (layout :data:`COMMAND_ROW`, as ``washout.C_*``)."""
+                 flags: int = 0, horizon: tuple[float, float, tuple] | None = None) -> MotionCommand:
+        """From an engine command row (layout :data:`COMMAND_ROW`, as ``washout.C_*``) and a
+        horizon (t0 [s], step [s], the nodes flat in :data:`HORIZON_NODE` order)."""
         r = row.tolist()
-        return cls(header, source_seq, source_stamp_ns, t_s, flags=flags, **_split_row(r))
+        h0, hs, hn = horizon if horizon is not None else (0.0, 0.0, NO_HORIZON)
+        return cls(header, source_seq, source_stamp_ns, t_s, flags=flags, horizon_t0_s=h0, horizon_step_s=hs,
+                   horizon=hn, **_split_row(r))
 
     def to_row(self) -> np.ndarray:
         """The engine command row this command carries (inverse of :meth:`from_row`)."""

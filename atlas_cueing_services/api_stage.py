@@ -6,6 +6,7 @@ import threading
 from pathlib import Path
 
 import uvicorn
+import zenoh
 
 from atlas_cueing.config_store import ConfigStore
 from atlas_cueing.envelope import MachineEnvelope
@@ -28,8 +29,8 @@ class ApiStage(Stage):
         self.state_dir = state_dir
         self.port = self.cfg.api.port if port is None else port
 
-    def open(self) -> None:
-        super().open()
+    def open(self, session: zenoh.Session | None = None) -> None:
+        super().open(session)
         assert self.session is not None
         self.bus = Bus(self.session, self.pid, self.store, self.state_dir)
         self.app = create_app(self.store, self.bus, self.api_token)

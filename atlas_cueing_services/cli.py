@@ -8,7 +8,7 @@ import os
 import sys
 from pathlib import Path
 
-STAGES = ("source", "cueing", "kinematics", "api")
+STAGES = ("source", "cueing", "kinematics", "api", "control")
 
 
 def _setup_logging(stage: str) -> None:
@@ -82,6 +82,15 @@ def cmd_serve(args: argparse.Namespace) -> int:
         from .kinematics import KinematicsStage
 
         stage = KinematicsStage(cfg, state_dir=Path(args.state_dir) if args.state_dir else None, **kw)
+    elif args.stage == "control":
+        from .control import ControlProcess
+
+        control = ControlProcess(cfg, state_dir=Path(args.state_dir) if args.state_dir else None, **kw)
+        if args.duration is not None:
+            import threading
+
+            threading.Timer(args.duration, control.stop_event.set).start()
+        return control.serve()
     else:
         from .api_stage import ApiStage
 
@@ -189,7 +198,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
     sub.choices["bench"].set_defaults(pipeline_bench=bench_pipeline)
 
-    s = sub.add_parser("serve", help="run one stage: source, cueing or kinematics")
+    s = sub.add_parser("serve", help="run one stage (control: cueing and kinematics in one process)")
     s.add_argument("stage", choices=STAGES)
     s.add_argument("--config")
     s.add_argument("--duration", type=float, default=None, help="stop after this many seconds")

@@ -16,6 +16,7 @@ import random
 import sys
 import threading
 import time
+from collections.abc import Callable
 
 import zenoh
 
@@ -41,9 +42,12 @@ class CueingStage(Stage):
         self.ctrl = CueingController(self.cfg, random.getrandbits(32), engine)
         self.lock = threading.Lock()
         self.retune_q: queue.Queue[PlatformConfig | None] = queue.Queue()
+        #: In a fused control process: the drive side, handed every command in-process
+        #: (``control.ControlProcess``); the command is published all the same.
+        self.drive: Callable[[MotionCommand], None] | None = None
 
-    def open(self) -> None:
-        super().open()
+    def open(self, session: zenoh.Session | None = None) -> None:
+        super().open(session)
         assert self.session is not None
         self.pub = binary_publisher(self.session, self.pid, keys.MOTION_COMMAND)
         self.sub = self.session.declare_subscriber(keys.key(self.pid, keys.VEHICLE_STATE), self._on_sample)
@@ -61,6 +65,8 @@ class CueingStage(Stage):
                 self._send(self.ctrl.tick(now, time.time_ns()))
 
     def _send(self, cmd: MotionCommand) -> None:
+        if self.drive is not None:
+            self.drive(cmd)
         self.pub.put(cmd.encode())
         self.count_output()
 

@@ -25,7 +25,7 @@ import zenoh
 from atlas_cueing import keys
 from atlas_cueing.atomic import atomic_write_text
 from atlas_cueing.config import PlatformConfig
-from atlas_cueing.messages import ActuatorCommand
+from atlas_cueing.messages import ActuatorCommand, MotionCommand
 from atlas_cueing.runtime import DriveController
 from atlas_cueing.runtime.drive_controller import DriveState
 
@@ -55,8 +55,11 @@ def load_drive_state(path: Path, cfg: PlatformConfig) -> DriveState | None:
 class KinematicsStage(Stage):
     name = "kinematics"
 
-    def __init__(self, *args, state_dir: Path | None = None, **kw) -> None:
+    def __init__(self, *args, state_dir: Path | None = None, network_commands: bool = True, **kw) -> None:
+        """``network_commands``: follow motion commands from the network (a cueing stage of
+        its own process), or only those handed to :meth:`take` (a fused control process)."""
         super().__init__(*args, **kw)
+        self.network_commands = network_commands
         self.state_file = Path(state_dir) / "drive-state.json" if state_dir else None
         restored = load_drive_state(self.state_file, self.cfg) if self.state_file else None
         if self.state_file is not None and restored is None and self.state_file.exists():
@@ -67,11 +70,12 @@ class KinematicsStage(Stage):
         self.lock = threading.Lock()
         self._next_state_write = 0.0
 
-    def open(self) -> None:
-        super().open()
+    def open(self, session: zenoh.Session | None = None) -> None:
+        super().open(session)
         assert self.session is not None
         self.pub = binary_publisher(self.session, self.pid, keys.ACTUATOR_COMMAND)
-        self.sub = self.session.declare_subscriber(keys.key(self.pid, keys.MOTION_COMMAND), self.on_command)
+        if self.network_commands:
+            self.sub = self.session.declare_subscriber(keys.key(self.pid, keys.MOTION_COMMAND), self.on_command)
         self.queryable = self.session.declare_queryable(keys.key(self.pid, keys.PLATFORM_STATE), self.on_query)
 
     # -- live config, e-stop, state queries ----------------------------------------------------
@@ -95,6 +99,13 @@ class KinematicsStage(Stage):
         payload = sample.payload.to_bytes()
         with self.lock:
             out = self.ctrl.on_payload(payload, time.monotonic(), time.time_ns())
+            if out is not None:
+                self._send(out)
+
+    def take(self, cmd: MotionCommand) -> None:
+        """A motion command handed over in-process (the fused control process)."""
+        with self.lock:
+            out = self.ctrl.on_command(cmd, time.monotonic(), time.time_ns())
             if out is not None:
                 self._send(out)
 

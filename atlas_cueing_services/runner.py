@@ -39,6 +39,22 @@ log = logging.getLogger("atlas.run")
 #: Start order: the drives side first, so a (re)started cueing stage can ask it where the
 #: platform is; the source last.
 STAGE_ORDER = ("api", "kinematics", "cueing", "source")
+#: The processes of a fused control path (``stages.control_process: fused``): ``control``
+#: is cueing and kinematics in one.
+FUSED = {"kinematics": "control", "cueing": "control"}
+
+
+def processes(stages: tuple[str, ...], control_process: str) -> tuple[str, ...]:
+    """The processes that run ``stages``: cueing and kinematics fused into ``control``
+    when both run and the config says so."""
+    if control_process != "fused" or not {"kinematics", "cueing"} <= set(stages):
+        return stages
+    out: list[str] = []
+    for st in stages:
+        p = FUSED.get(st, st)
+        if p not in out:
+            out.append(p)
+    return tuple(out)
 
 
 def connect_args(flag: str, endpoints: list[str], own: str | None) -> list[str]:
@@ -135,6 +151,8 @@ class Supervisor:
         self.config_path = Path(config_path)
         if cfg.source.kind == "external":  # an outside program publishes vehicle/state
             stages = tuple(st for st in stages if st != "source")
+        self.stages = stages  # what the status line shows
+        stages = processes(stages, cfg.stages.control_process)
         ports = free_ports(len(stages) + 1)
         eps = [f"tcp/127.0.0.1:{p}" for p in ports]
         self.endpoint = eps[-1]  # the supervisor's place in the stages' mesh
@@ -191,9 +209,9 @@ class Supervisor:
                 self._vs_mark = (now, n)
             parts.append(f"vehicle/state external {self.vehicle_hz:.0f} Hz" if n else
                          "vehicle/state external: waiting for a publisher")
-        for st in self.children:
+        for st in self.stages:
             s = self.status.get(st)
-            c = self.children[st]
+            c = self.children[st if st in self.children else FUSED[st]]
             mark = "up" if st in self.alive else "down"
             if s is None:
                 parts.append(f"{st} {mark}")

@@ -9,6 +9,8 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import zenoh
+
 from atlas_cueing import keys
 from atlas_cueing.messages import Header, VehicleState
 from atlas_cueing.vehicle_sources import JSBSimVehicle, Sample, replay_samples
@@ -27,8 +29,8 @@ class SourceStage(Stage):
         self.state_dir = state_dir or Path(tempfile.mkdtemp(prefix="atlas-jsbsim-"))
         self.vehicle: JSBSimVehicle | None = None
 
-    def open(self) -> None:
-        super().open()
+    def open(self, session: zenoh.Session | None = None) -> None:
+        super().open(session)
         assert self.session is not None
         self.pub = binary_publisher(self.session, self.pid, keys.VEHICLE_STATE)
 

@@ -69,12 +69,15 @@ class Stage:
         self.pending_restart: list[str] = []
         self.cfg_lock = threading.RLock()
         self.applying_live = False  # becomes True once the stage runs: later configs apply live
+        self._own_session = True
 
-    def open(self) -> None:
-        """The I/O: the session, the status publisher, and (but for the api itself) the
-        config and e-stop subscriptions and the current config from the api stage.
-        Subclasses declare their own subscriptions after calling this."""
-        self.session = open_session(self.cfg.zenoh, self.listen, self.connect)
+    def open(self, session: zenoh.Session | None = None) -> None:
+        """The I/O: the session (its own, or one it shares with another stage of the same
+        process), the status publisher, and (but for the api itself) the config and e-stop
+        subscriptions and the current config from the api stage. Subclasses declare their
+        own subscriptions after calling this."""
+        self._own_session = session is None
+        self.session = open_session(self.cfg.zenoh, self.listen, self.connect) if session is None else session
         self.status_pub = self.session.declare_publisher(keys.status(self.pid, self.name),
                                                          encoding=zenoh.Encoding.APPLICATION_JSON)
         if self.follows_api:
@@ -233,10 +236,22 @@ class Stage:
         try:
             if self.token is not None:
                 self.token.undeclare()
-            if self.session is not None:
+                self.token = None
+            if self.session is not None and self._own_session:
                 self.session.close()
         except zenoh.ZError:  # pragma: no cover
             pass
+
+    def begin(self) -> None:
+        """Between :meth:`open` and :meth:`run`: priority, the collector, live configs
+        from now on, and the liveliness token (alive means ready)."""
+        raise_priority(self.cfg.stages.nice, self.log, self.cfg.stages.realtime_priority)
+        self.log.info("started (platform %s, pid %d)", self.pid, os.getpid())
+        quiet_collector()
+        with self.cfg_lock:
+            self.applying_live = True
+        assert self.session is not None
+        self.token = self.session.liveliness().declare_token(keys.alive(self.pid, self.name))
 
     def serve(self) -> int:
         """Open, run until SIGINT/SIGTERM; always close the session."""
@@ -245,30 +260,32 @@ class Stage:
         except BaseException:
             self.close()
             raise
-
-        def stop(signum: int, _frame: object) -> None:
-            self.log.info("signal %d: stopping", signum)
-            self.stop_event.set()
-
-        signal.signal(signal.SIGINT, stop)
-        signal.signal(signal.SIGTERM, stop)
-        raise_priority(self.cfg.stages.nice, self.log, self.cfg.stages.realtime_priority)
-        self.log.info("started (platform %s, pid %d)", self.pid, os.getpid())
-        # What exists now lives for the whole run: keep the cyclic collector off it, and
-        # let it run rarely (a full collection is a multi-millisecond pause at 1 kHz).
-        gc.collect()
-        gc.freeze()
-        gc.set_threshold(50_000, 50, 100)
-        with self.cfg_lock:
-            self.applying_live = True
-        assert self.session is not None
-        self.token = self.session.liveliness().declare_token(keys.alive(self.pid, self.name))
+        stop_on_signals(self.stop_event, self.log)
+        self.begin()
         try:
             self.run()
         finally:
             self.close()
             self.log.info("stopped")
         return 0
+
+
+def stop_on_signals(stop_event: threading.Event, log: logging.Logger) -> None:
+    def stop(signum: int, _frame: object) -> None:
+        log.info("signal %d: stopping", signum)
+        stop_event.set()
+
+    signal.signal(signal.SIGINT, stop)
+    signal.signal(signal.SIGTERM, stop)
+
+
+def quiet_collector() -> None:
+    """What exists now lives for the whole run: keep the cyclic collector off it, and let it
+    run rarely (a full collection is a multi-millisecond pause at 1 kHz; the tick itself
+    allocates nothing that makes a reference cycle)."""
+    gc.collect()
+    gc.freeze()
+    gc.set_threshold(50_000, 50, 100)
 
 
 def raise_priority(nice: int, log: logging.Logger, realtime: int = 0) -> None:

@@ -86,6 +86,7 @@ ranges:
   perception.otolith.threshold_m_s2:      {min: 0.0,   max: 10.0}
   stages.source_timeout_ms:               {min: 10.0,  max: 10000.0}
   stages.command_timeout_ms:              {min: 2.0,   max: 500.0}
+  stages.ride_through_ms:                 {min: 0.0,   max: 200.0}
   stages.stale_blend_s:                   {min: 0.05,  max: 30.0}
   stages.status_hz:                       {min: 0.1,   max: 50.0}
   source.sim_hz:                          {min: 10.0,  max: 2000.0}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
 
@@ -22,6 +23,7 @@ from atlas_cueing.messages import (
 )
 
 H = Header("atlas1", 0xDEADBEEF, 42, 1_700_000_000_123_456_789)
+DIGESTS_V2 = ["8b19645dde2897e1", "1aa5970f4d06890d", "4cbe1b55aa7bdc4e"]
 finite = st.floats(-1e6, 1e6, allow_nan=False)
 
 
@@ -31,7 +33,9 @@ def vehicle() -> VehicleState:
 
 def motion(n: int = 3) -> MotionCommand:
     return MotionCommand(H, 41, 1_700_000_000_000_000_000, 3.25, (0.1, 0.2, 0.3), (0.4, 0.5, 0.6), (0.7, 0.8, 0.9),
-                         (1.0, 0.0, 0.0, 0.0), (0.01, 0.02, 0.03), (0.1, 0.2, 0.3), 5, tuple(np.arange(n) * 1.5))
+                         (1.0, 0.0, 0.0, 0.0), (0.01, 0.02, 0.03), (0.1, 0.2, 0.3), 5, horizon_t0_s=3.25,
+                         horizon_step_s=0.005, horizon=tuple(0.01 * k for k in range(120)),
+                         wheels=tuple(np.arange(n) * 1.5))
 
 
 def actuator(n: int = 3) -> ActuatorCommand:
@@ -42,7 +46,7 @@ def actuator(n: int = 3) -> ActuatorCommand:
 def test_sizes_are_the_documented_ones():
     assert HEADER.size == 40
     assert len(vehicle().encode()) == 128
-    assert len(motion(3).encode()) == 40 + 184 + 24
+    assert len(motion(3).encode()) == 40 + 184 + 16 + 8 * 120 + 24  # v2: horizon t0, step, 8 x 15 floats
     assert len(actuator(3).encode()) == 40 + 104 + 48
 
 
@@ -57,12 +61,13 @@ def test_layout_is_plain_little_endian_structs():
     """What a C decoder would do: fixed offsets, little endian."""
     b = motion(3).encode()
     magic, version, mtype, pid, stream, seq, _stamp = struct.unpack_from("<2sBB16sIQq", b, 0)
-    assert (magic, version, mtype, pid.rstrip(b"\0"), stream, seq) == (b"AT", 1, 2, b"atlas1", 0xDEADBEEF, 42)
+    assert (magic, version, mtype, pid.rstrip(b"\0"), stream, seq) == (b"AT", 2, 2, b"atlas1", 0xDEADBEEF, 42)
     src_seq, _src_stamp, t = struct.unpack_from("<Qqd", b, 40)
     assert (src_seq, t) == (41, 3.25)
     n = struct.unpack_from("<H", b, 40 + 180)[0]
     assert n == 3
-    assert struct.unpack_from("<3d", b, 40 + 184) == (0.0, 1.5, 3.0)
+    assert struct.unpack_from("<2d", b, 40 + 184) == (3.25, 0.005)  # horizon t0, step
+    assert struct.unpack_from("<3d", b, 40 + 184 + 16 + 960) == (0.0, 1.5, 3.0)
 
 
 @settings(max_examples=200, deadline=None)
@@ -119,25 +124,57 @@ def test_platform_id_longer_than_its_field_is_refused():
         VehicleState(Header("x" * 17, 0, 0, 0), 0.0, (0, 0, 0), (0, 0, 0)).encode()
 
 
-def test_golden_bytes_of_schema_version_1():
-    """The wire bytes, packed by hand with the v1 formats (independent of the tables), and
-    pinned by hash: a change of the tables that moves a byte fails here."""
-    import hashlib
-
-    head = struct.pack("<2sBB16sIQq", b"AT", 1, 0, b"atlas1".ljust(16, b"\0"), 0xDEADBEEF, 42,
+def _golden(version: int) -> tuple[bytes, bytes, bytes]:
+    """The wire bytes of :func:`vehicle`, :func:`motion` (3) and :func:`actuator` (2), packed
+    by hand with the formats of a schema version (independent of the tables)."""
+    head = struct.pack("<2sBB16sIQq", b"AT", version, 0, b"atlas1".ljust(16, b"\0"), 0xDEADBEEF, 42,
                        1_700_000_000_123_456_789)
     typed = lambda t: head[:3] + bytes([t]) + head[4:]  # noqa: E731
     v = typed(1) + struct.pack("<d3d3d4d", 12.5, 0.1, -0.2, -9.80665, 0.01, 0.02, 0.03, 1.0, 0.0, 0.0, 0.0)
-    m = typed(2) + struct.pack("<Qqd3d3d3d4d3d3dIHH3d", 41, 1_700_000_000_000_000_000, 3.25, 0.1, 0.2, 0.3,
+    horizon = struct.pack("<2d120d", 3.25, 0.005, *(0.01 * k for k in range(120))) if version >= 2 else b""
+    m = typed(2) + struct.pack("<Qqd3d3d3d4d3d3dIHH", 41, 1_700_000_000_000_000_000, 3.25, 0.1, 0.2, 0.3,
                                0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 0.0, 0.0, 0.0, 0.01, 0.02, 0.03, 0.1, 0.2, 0.3,
-                               5, 3, 0, 0.0, 1.5, 3.0)
+                               5, 3, 0) + horizon + struct.pack("<3d", 0.0, 1.5, 3.0)
     a = typed(3) + struct.pack("<Qqd3d3d3dIHH4d", 41, 7, 3.25, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9,
                                0, 2, 0, 0.0, 1.0, -0.0, -2.0)
+    return v, m, a
+
+
+def test_golden_bytes_of_schema_version_2():
+    """The wire bytes as packed by hand, pinned by hash: a change of the tables that moves
+    a byte fails here."""
+    import hashlib
+
+    v, m, a = _golden(2)
     assert vehicle().encode() == v
     assert motion(3).encode() == m
     assert actuator(2).encode() == a
     digests = [hashlib.sha256(b).hexdigest()[:16] for b in (v, m, a)]
-    assert digests == ["f7b1542eaf7ded66", "a44b9e24dad1a402", "3da04fe138a416dd"]
+    assert digests == DIGESTS_V2
+
+
+def test_version_1_messages_are_still_read():
+    """A version-1 producer (an older source or a third-party drive gateway) is understood:
+    the same messages, and a motion command without a horizon."""
+    v, m, a = _golden(1)
+    assert VehicleState.decode(v) == vehicle()
+    assert ActuatorCommand.decode(a) == actuator(2)
+    old = MotionCommand.decode(m)
+    assert old.horizon_step_s == 0.0 and old.horizon_nodes() is None
+    assert dataclasses.replace(old, horizon_t0_s=3.25, horizon_step_s=0.005,
+                               horizon=tuple(0.01 * k for k in range(120))) == motion(3)
+    with pytest.raises(DecodeError, match="schema version 3"):
+        MotionCommand.decode(m[:2] + bytes([3]) + m[3:])
+
+
+def test_a_horizon_reads_as_timed_setpoints():
+    nodes = motion(3).horizon_nodes()
+    assert nodes.shape == (8, 16)
+    np.testing.assert_allclose(nodes[:, 0], 3.25 + 0.005 * np.arange(1, 9))
+    np.testing.assert_allclose(nodes[1, 1:], 0.01 * np.arange(15, 30))
+    bad = dataclasses.replace(motion(3), horizon_step_s=-0.001).encode()
+    with pytest.raises(DecodeError, match="horizon step"):
+        MotionCommand.decode(bad)
 
 
 def test_csv_columns_and_rows_come_from_the_tables():
@@ -179,8 +216,11 @@ def test_docs_offset_tables_are_the_tables():
 
 
 def test_offsets_of_the_tables_are_the_v1_offsets():
-    from atlas_cueing.messages import ACTUATOR_TABLE, MOTION_TABLE
+    """Version 2 only appended the horizon: every version-1 offset is where it was."""
+    from atlas_cueing.messages import ACTUATOR_TABLE, MOTION_TABLE, MOTION_TABLE_V1
 
-    assert MOTION_TABLE.byte_offset("flags") == 176 and MOTION_TABLE.byte_offset("n") == 180
-    assert MOTION_TABLE.nbytes == 184 and ACTUATOR_TABLE.nbytes == 104
+    for t in (MOTION_TABLE, MOTION_TABLE_V1):
+        assert t.byte_offset("flags") == 176 and t.byte_offset("n") == 180
+    assert MOTION_TABLE_V1.nbytes == 184 and ACTUATOR_TABLE.nbytes == 104
+    assert MOTION_TABLE.byte_offset("horizon_t0_s") == 184 and MOTION_TABLE.nbytes == 184 + 16 + 960
     assert ACTUATOR_TABLE.byte_offset("axis_acc") == 72

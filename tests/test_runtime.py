@@ -185,7 +185,7 @@ def test_a_tighter_stroke_while_moving_is_reached_by_braking_not_a_step():
         if k == 10:
             drv.apply(tight)
         cmd = MotionCommand(Header(PID, CUE, k, 0), 0, 0, t, (0.38, 0, 0), (0, 0, 0), (0, 0, 0), (1, 0, 0, 0),
-                            (0, 0, 0), (0, 0, 0), 0, (0.0, 0.0, 0.0))
+                            (0, 0, 0), (0, 0, 0), 0, wheels=(0.0, 0.0, 0.0))
         a = drv.on_command(cmd, t, 0)
         rows.append([*a.axis_pos, *a.axis_vel, *a.axis_acc])
         t += DT
@@ -201,7 +201,7 @@ def test_a_tighter_stroke_while_moving_is_reached_by_braking_not_a_step():
 
 def command(seq, stream=CUE, p=(0.0, 0.0, 0.0), Om=(0.0, 0.0, 0.0), t=0.0):
     return MotionCommand(Header(PID, stream, seq, 0), 0, 0, t, tuple(p), (0, 0, 0), (0, 0, 0), (1, 0, 0, 0),
-                         tuple(Om), (0, 0, 0), 0, (0.0, 0.0, 0.0))
+                         tuple(Om), (0, 0, 0), 0, wheels=(0.0, 0.0, 0.0))
 
 
 def test_a_forged_huge_sequence_number_cannot_silence_the_real_stream():
@@ -449,7 +449,7 @@ def test_a_limit_tightened_while_the_gantry_moves_is_reached_by_braking_never_a_
             drv.apply(tight)
         p, v, a = 0.8 * math.sin(1.2 * t), 0.96 * math.cos(1.2 * t), -1.152 * math.sin(1.2 * t)
         cmd = MotionCommand(Header(PID, CUE, k, 0), 0, 0, t, (p, 0.5 * p, 0.3 * p), (v, 0.5 * v, 0.3 * v),
-                            (a, 0.5 * a, 0.3 * a), (1, 0, 0, 0), (0, 0, 0), (0, 0, 0), 0, (0.0, 0.0, 0.0))
+                            (a, 0.5 * a, 0.3 * a), (1, 0, 0, 0), (0, 0, 0), (0, 0, 0), 0, wheels=(0.0, 0.0, 0.0))
         out = drv.on_command(cmd, t, 0)
         rows.append([*out.axis_pos, *out.axis_vel, *out.axis_acc])
         t += DT

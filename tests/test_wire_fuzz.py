@@ -33,11 +33,14 @@ def raw_vehicle_state(stream, seq, t, vals) -> bytes:
 
 def raw_motion_command(stream, seq, vals, flags) -> bytes:
     c = MotionCommand(Header(PID, stream, seq, 0), 0, 0, 0.0, (0.0,) * 3, (0.0,) * 3, (0.0,) * 3, (1.0, 0.0, 0.0, 0.0),
-                      (0.0,) * 3, (0.0,) * 3, 0, (0.0, 0.0, 0.0)).encode()
+                      (0.0,) * 3, (0.0,) * 3, 0, wheels=(0.0, 0.0, 0.0)).encode()
     head = c[:40]
     body = struct.pack("<Qqd3d3d3d4d3d3dIHH", 0, 0, vals[0], *vals[1:4], *vals[4:7], *vals[7:10], *vals[10:14],
                        *vals[14:17], *vals[17:20], flags & 0xFFFFFFFF, 3, 0)
-    return head + body + struct.pack("<3d", *vals[20:23])
+    # every other command with a horizon made of the same (extreme) values, a step of 5 ms
+    node = [*vals[1:10], *vals[14:20]]
+    horizon = struct.pack("<2d120d", vals[0] - 0.004, 0.005, *(node * 8)) if seq % 2 else bytes(16 + 960)
+    return head + body + horizon + struct.pack("<3d", *vals[20:23])
 
 
 EVENT = st.one_of(
@@ -77,7 +80,8 @@ def test_nothing_on_the_wire_takes_the_platform_out_of_its_limits(events, where)
             _, stream, seq, n = ev
             for i in range(n):
                 c = MotionCommand(Header(PID, stream, (seq + i) % 2**64, 0), 0, 0, 0.0, (0.9, -0.9, 0.4), (1, 1, 1),
-                                  (5, 5, 5), (1.0, 0.0, 0.0, 0.0), (3.0, 0.0, 0.0), (0.0,) * 3, 0, (30.0, -30.0, 0.0))
+                                  (5, 5, 5), (1.0, 0.0, 0.0, 0.0), (3.0, 0.0, 0.0), (0.0,) * 3, 0,
+                                  wheels=(30.0, -30.0, 0.0))
                 a = r.drv.on_command(c, r.now, 0)
                 if a is not None:
                     r.out.append(a)

@@ -25,6 +25,13 @@ may run it); :meth:`apply` swaps it in at a tick boundary in microseconds.
 
 E-stop. The commanded motion is braked to rest at the limits from where it was; on release
 cueing resumes from where the drives brought the platform to rest.
+
+Horizon. Every command carries what the next ticks will command if no new vehicle state
+comes (``CueingEngine.predict``: the engine's ticks run ahead on copies of its state), as
+``HORIZON_NODES`` setpoints ``h`` apart covering ``stages.ride_through_ms`` from any command
+that carries it; it is refreshed every ``h``. The drive side plays it out when a command
+is late (``DriveController``), so a stall of this process is not a brake at the drives.
+While braking (e-stop, recovery, no input) commands carry no horizon.
 """
 
 from __future__ import annotations
@@ -38,7 +45,17 @@ import numpy as np
 from ..config import PlatformConfig
 from ..engine import CueingEngine, PreparedConfig
 from ..frames import G0
-from ..messages import F_ESTOP, F_STALE_SOURCE, DecodeError, Header, MotionCommand, VehicleState, command_row
+from ..messages import (
+    F_ESTOP,
+    F_STALE_SOURCE,
+    HORIZON_NODE,
+    HORIZON_NODES,
+    DecodeError,
+    Header,
+    MotionCommand,
+    VehicleState,
+    command_row,
+)
 from ..safety import Limits, PlatformState
 from ..washout import C_OM, C_P, N_STATE, S_A, S_OM, S_P, S_Q, S_V
 from .streams import StreamFollower
@@ -101,6 +118,27 @@ class CueingController:
         self.events: list[str] = []  # for the adapter to log (it drains the list)
         self.latency_us: list[float] = []  # stamp of a vehicle state -> first command from it
         self._latency_seq = -1
+        self._nodes = np.zeros((HORIZON_NODES, HORIZON_NODE.size))
+        self._horizon: tuple[float, float, tuple] | None = None  # (t0 [s], step [s], nodes), as sent
+        self._horizon_k = 0  # the tick at which it is refreshed
+        self.horizon_ticks = horizon_step_ticks(cfg)
+
+    # -- the horizon -------------------------------------------------------------------------
+
+    def _refresh_horizon(self, tau: float) -> None:
+        """After the tick at tau: the horizon from here, every ``horizon_ticks`` ticks."""
+        h = self.horizon_ticks
+        if h == 0:
+            self._horizon = None
+            return
+        if self._horizon is not None and self.k < self._horizon_k:
+            return
+        self.engine.predict(tau, h, self._nodes)
+        self._horizon_k = self.k + h
+        ok = np.isfinite(self._nodes).all() and float(np.abs(self._nodes[:, 9:12]).max()) <= SANE_OMEGA_RAD_S
+        self._horizon = (tau, h * self.dt, tuple(self._nodes.ravel().tolist())) if ok else None
+        if not ok:
+            self.counters["horizons_refused"] += 1
 
     # -- clock -------------------------------------------------------------------------------
 
@@ -297,9 +335,11 @@ class CueingController:
         """One control tick; the next deadline moves one period."""
         tau = self.tau
         flags = F_STALE_SOURCE if self.stale else 0
+        horizon = None
         if self.estop or not self.engine.has_input:
             row = self._brake_row()
             flags |= F_ESTOP if self.estop else F_STALE_SOURCE
+            self._horizon = None
         else:
             if self.braking is not None:  # released or recovered: resume from the brake's state
                 s = self.braking
@@ -307,16 +347,20 @@ class CueingController:
                 self.braking = None
                 self.recover_pending = False
                 self.events.append("cueing resumes from rest")
+                self._horizon = None
             row = self.engine.tick(tau)
             if self._sane(row):
                 np.copyto(self._good_st, self.engine.st)
                 self._has_good = True
+                self._refresh_horizon(tau)
+                horizon = self._horizon
             else:
                 self._recover()
                 row = self._brake_row()
                 flags |= F_STALE_SOURCE
+                self._horizon = None
         h = Header(self.pid, self.stream_id, self.seq, wall_ns)
-        cmd = MotionCommand.from_row(h, self.src_seq, self.src_stamp, tau, row, flags)
+        cmd = MotionCommand.from_row(h, self.src_seq, self.src_stamp, tau, row, flags, horizon)
         if not self.stale and self.src_seq != self._latency_seq:
             self._latency_seq = self.src_seq
             self.latency_us.append((wall_ns - self.src_stamp) / 1000.0)
@@ -337,6 +381,8 @@ class CueingController:
         self.engine.apply(p.engine)
         self.limits = p.limits
         self.cfg = p.engine.cfg
+        self.horizon_ticks = horizon_step_ticks(self.cfg)
+        self._horizon = None  # predicted again from the next tick
         self.follower.takeover_s = self.cfg.stages.source_timeout_ms * 1e-3
 
     def on_estop(self, on: bool, drive_state: dict | None = None) -> None:
@@ -353,6 +399,16 @@ class CueingController:
                 "gaps": self.follower.gaps, "seq": self.seq, "clamps": self.engine.clamp_count,
                 "retunes": self.engine.retunes, "blending": self.engine.blending,
                 "counters": {**self.counters, **self.follower.counters}}
+
+
+def horizon_step_ticks(cfg: PlatformConfig) -> int:
+    """Ticks between horizon setpoints: the horizon, refreshed every step, covers
+    ``stages.ride_through_ms`` from every command that carries it (K - 1 steps); 0 without
+    a ride-through."""
+    rt = cfg.stages.ride_through_s
+    if rt <= 0:
+        return 0
+    return max(1, math.ceil(rt * cfg.rates.control_hz / (HORIZON_NODES - 1) - 1e-9))
 
 
 def _platform_state(d: dict) -> PlatformState | None:

@@ -14,10 +14,16 @@ limits of ``gantry.limits`` and ``drives`` on every one of them, whatever arrive
   (position: as the axis comes inside; velocity at half the deceleration limit;
   acceleration at half the jerk limit).
 
-It takes commands from one producer at a time (``StreamFollower``), brakes to rest and
-holds when no valid command came for ``stages.command_timeout_ms`` or while the e-stop
-is engaged, and flags what it limited. Time comes in as ``now`` [s] (monotonic), the
-header stamp as ``wall_ns``; there is no clock, thread or socket here.
+It takes commands from one producer at a time (``StreamFollower``) and flags what it
+limited. When the next command is late (half a period past its time) it rides through:
+it plays out the last command's horizon (cueing's prediction of its next ticks), a tick
+each period through the same limits, flagged RIDE_THROUGH, for up to
+``stages.ride_through_ms``; commands that arrive for times already played out refresh the
+plan and are not played again, the first one ahead of it is followed (within the jerk
+limit: no step). Past the ride-through (or after ``stages.command_timeout_ms`` for a
+command without a horizon), and at once under e-stop, it brakes to rest and holds until a
+command is followed again. Time comes in as ``now`` [s] (monotonic), the header stamp as
+``wall_ns``; there is no clock, thread or socket here.
 """
 
 from __future__ import annotations
@@ -36,7 +42,9 @@ from ..messages import (
     F_ESTOP,
     F_HELD,
     F_LIMITED,
+    F_RIDE_THROUGH,
     F_WHEEL_LIMITED,
+    HORIZON_NODES,
     ActuatorCommand,
     DecodeError,
     Header,
@@ -51,6 +59,12 @@ MAX_MAGNITUDE = 1e4
 #: Commands a second the drive side admits from its producer, as a multiple of the control
 #: rate (a flood beyond it is refused and counted).
 FLOOD_FACTOR = 1.5
+
+#: A command this late (in periods past the previous one) is ridden through.
+LATE_PERIODS = 1.5
+
+#: A ride-through this long (in ticks) or longer is logged (shorter ones are counted).
+LOG_RIDE_TICKS = 5
 
 
 @dataclass
@@ -173,6 +187,15 @@ class DriveController:
         self.latency_us: list[float] = []  # e2e of the first command from each vehicle state
         self._latency_seq = -1
         self._next_hold = 0.0
+        # the plan a late command is ridden through on: the last followed command's setpoint
+        # then its horizon, rows (t [s], p, v, a, Omega, Omega_dot); rows 0 .. plan_n - 1 used
+        self.plan = np.zeros((HORIZON_NODES + 1, 16))
+        self.plan_n = 0
+        self._plan_meta = (0, 0, 0)  # (flags, source seq, source stamp) of the plan's command
+        self.played_until: float | None = None  # control time played out of the plan
+        self.ride_since: float | None = None
+        self.ride_ticks = 0
+        self._next_ride = math.inf
 
     # -- configuration and e-stop ------------------------------------------------------------
 
@@ -327,6 +350,14 @@ class DriveController:
                         ("Omega_dot", cmd.Omega_dot), ("wheels", cmd.wheels)):
             if max((abs(c) for c in x), default=0.0) > MAX_MAGNITUDE:
                 return f"{name} {max(abs(c) for c in x):.3g} beyond any machine (> {MAX_MAGNITUDE:g})"
+        if cmd.horizon_step_s > 0.0:
+            span = HORIZON_NODES * cmd.horizon_step_s
+            if not (0.5 * self.dt <= cmd.horizon_step_s <= 1.0):
+                return f"horizon step {cmd.horizon_step_s:.3g} s outside [{0.5 * self.dt:.3g}, 1] s"
+            if not (cmd.t_s - span <= cmd.horizon_t0_s <= cmd.t_s + 1e-9):
+                return f"horizon starts at {cmd.horizon_t0_s:.6g} s, not within {span:.3g} s before the command"
+            if max(abs(c) for c in cmd.horizon) > MAX_MAGNITUDE:
+                return f"horizon value {max(abs(c) for c in cmd.horizon):.3g} beyond any machine"
         return None
 
     def on_payload(self, payload: bytes, now: float, wall_ns: int) -> ActuatorCommand | None:
@@ -353,6 +384,15 @@ class DriveController:
             # the watchdog brakes and holds from where the drives are, until both the
             # e-stop and cueing's own braking are over
             return None
+        if self.played_until is not None and \
+                self.played_until - self.ride_through_s - self.dt <= cmd.t_s <= self.played_until + 1e-9:
+            # late: its time is already played out of the plan; its horizon is the newer plan
+            self._take_plan(cmd)
+            self.counters["late_commands"] += 1
+            return None
+        self._take_plan(cmd)
+        if self.played_until is not None:
+            self._ride_over(now, "commands back")
         self._ease_into_limits()
         lim_g = self._gantry(cmd.p, cmd.v, cmd.a)
         lim_s = self._sphere(np.asarray(cmd.Omega, float), np.asarray(cmd.Omega_dot, float))
@@ -362,6 +402,7 @@ class DriveController:
                                f"{(now - (self.hold_since or now)) * 1e3:.0f} ms")
         self.holding, self.hold_since, self.hold_event = False, None, False
         self.last_cmd = now
+        self._next_ride = now + LATE_PERIODS * self.dt
         self.commands_seen += 1
         flags = cmd.flags & ~F_HELD
         if lim_s:
@@ -376,35 +417,112 @@ class DriveController:
         self._next_hold = now + self.dt
         return self._actuator(flags, cmd.source_seq, cmd.source_stamp_ns, wall_ns)
 
+    # -- riding through a late command ------------------------------------------------------------
+
+    @property
+    def ride_through_s(self) -> float:
+        return self.cfg.stages.ride_through_s
+
+    def _take_plan(self, cmd: MotionCommand) -> None:
+        """The command's setpoint and the part of its horizon after it, as the plan."""
+        P = self.plan
+        P[0, 0] = cmd.t_s
+        P[0, 1:10] = (*cmd.p, *cmd.v, *cmd.a)
+        P[0, 10:16] = (*cmd.Omega, *cmd.Omega_dot)
+        n = 1
+        nodes = cmd.horizon_nodes() if self.ride_through_s > 0 else None
+        if nodes is not None:
+            ahead = nodes[nodes[:, 0] > cmd.t_s + 1e-9]
+            P[1:1 + len(ahead)] = ahead
+            n += len(ahead)
+        self.plan_n = n
+        self._plan_meta = (cmd.flags & ~(F_HELD | F_RIDE_THROUGH), cmd.source_seq, cmd.source_stamp_ns)
+
+    def _plan_at(self, t: float) -> np.ndarray | None:
+        """The plan's setpoint at control time t (linear between its rows), None past it."""
+        P, n = self.plan, self.plan_n
+        if n < 2 or t > P[n - 1, 0] + 1e-9:
+            return None
+        j = int(np.searchsorted(P[:n, 0], t))
+        if j == 0:
+            return P[0, 1:].copy()
+        w = (t - P[j - 1, 0]) / (P[j, 0] - P[j - 1, 0])
+        return (1.0 - w) * P[j - 1, 1:] + w * P[j, 1:]
+
+    def _ride_over(self, now: float, why: str) -> None:
+        if self.ride_ticks >= LOG_RIDE_TICKS:
+            n = self.counters["long_ride_throughs"] = self.counters["long_ride_throughs"] + 1
+            if n <= 5 or n % 100 == 0:
+                self.events.append(f"late motion commands: {self.ride_ticks} ticks ridden through on the horizon "
+                                   f"({(now - (self.ride_since or now)) * 1e3:.0f} ms), {why} (x{n})")
+        self.played_until, self.ride_since, self.ride_ticks = None, None, 0
+
+    def _ride(self, now: float, wall_ns: int) -> ActuatorCommand | None:
+        """One tick played out of the plan, within the limits; None when the plan is over."""
+        t = self.t_s + self.dt
+        sp = self._plan_at(t)
+        if sp is None:
+            return None
+        if self.played_until is None:
+            self.ride_since = now
+            self.counters["ride_throughs"] += 1
+        self._ease_into_limits()
+        lim_g = self._gantry(sp[0:3], sp[3:6], sp[6:9])
+        lim_s = self._sphere(sp[9:12], sp[12:15])
+        self.t_s = self.played_until = t
+        self.ride_ticks += 1
+        self.counters["ride_through_ticks"] += 1
+        self._next_ride = max(self._next_ride + self.dt, now - 0.05)
+        flags, src_seq, src_stamp = self._plan_meta
+        flags |= F_RIDE_THROUGH | (F_WHEEL_LIMITED if lim_s else 0) | (F_LIMITED if lim_g else 0)
+        return self._actuator(flags, src_seq, src_stamp, wall_ns)
+
     # -- the watchdog --------------------------------------------------------------------------
 
     def must_hold(self, now: float) -> bool:
-        """Brake and hold now: the e-stop, or no valid command for the timeout."""
-        if self.estop:
+        """Brake and hold now: the e-stop, or no valid command for the ride-through (the
+        timeout for a command without a horizon), or the plan played out."""
+        if self.estop or self.last_cmd is None or self.holding:
             return True
-        timeout = self.cfg.stages.command_timeout_ms * 1e-3
-        return self.last_cmd is None or now - self.last_cmd > timeout
+        quiet = now - self.last_cmd
+        if self.ride_through_s > 0 and self.plan_n > 1:
+            return quiet > self.ride_through_s or (self.played_until is not None and
+                                                   self.t_s + self.dt > self.plan[self.plan_n - 1, 0] + 1e-9)
+        return quiet > self.cfg.stages.command_timeout_ms * 1e-3
 
     def next_wake(self, now: float) -> float:
         """When :meth:`watchdog` wants to run next [s]."""
         if self.must_hold(now):
             return max(self._next_hold, now)
+        if self.ride_through_s > 0 and self.plan_n > 1:
+            return max(self._next_ride, now)
         return (self.last_cmd or now) + self.cfg.stages.command_timeout_ms * 1e-3 + 1e-4
 
     def watchdog(self, now: float, wall_ns: int) -> ActuatorCommand | None:
-        """While commands flow: nothing. Otherwise one tick of braking to rest (gantry and
+        """While commands flow: nothing. A command late: a tick ridden through on the plan.
+        Past the ride-through, or under e-stop: one tick of braking to rest (gantry and
         sphere at their limits) and holding there, flagged HELD, at the control rate."""
-        if not self.must_hold(now) or now < self._next_hold:
+        if not self.must_hold(now):
+            if self.ride_through_s > 0 and self.plan_n > 1 and now >= self._next_ride:
+                out = self._ride(now, wall_ns)
+                if out is not None:
+                    return out
+            if not self.must_hold(now):
+                return None
+        if now < self._next_hold:
             return None
         self._next_hold = max(self._next_hold + self.dt, now - 0.05)
+        if self.played_until is not None:
+            self._ride_over(now, "then held")
+        self.plan_n = 0
         moving = not self.s.at_rest()
         if not self.holding:
             self.holding, self.hold_since = True, now
             if moving or self.estop:  # at rest with nothing commanded yet: nothing brakes
                 self.hold_event = True
                 self.counters["holds"] += 1
-                why = "e-stop" if self.estop else \
-                    f"no valid motion command for {self.cfg.stages.command_timeout_ms:.0f} ms"
+                quiet = self.ride_through_s if self.ride_through_s > 0 else self.cfg.stages.command_timeout_ms * 1e-3
+                why = "e-stop" if self.estop else f"no valid motion command for {quiet * 1e3:.0f} ms"
                 self.events.append(f"{why}: braking to rest and holding")
         self._ease_into_limits()
         self._gantry(self.s.p.copy(), np.zeros(3), np.zeros(3))

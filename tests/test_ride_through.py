@@ -1,0 +1,197 @@
+"""Riding through late motion commands on the horizon, with a fake clock.
+
+Cueing stalls (as a process would: nothing for a while, then its timer's catch-up burst)
+for 10, 30 and 60 ms in the middle of a coordinated turn. The drives must ride through
+the first two with a command every period, none HELD, within every limit and close to
+what they would have done with no stall at all (an independent run), and brake at the
+end of the ride-through on the third; the e-stop is immediate whatever the horizon says.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from atlas_cueing.config import default_config
+from atlas_cueing.maneuvers import maneuver
+from atlas_cueing.messages import F_ESTOP, F_HELD, F_RIDE_THROUGH, HORIZON_NODES
+from atlas_cueing.runtime.cueing_controller import horizon_step_ticks
+from tests.test_runtime import DT, Rig, check_within_limits
+
+STALL_AT_S = 3.5  # mid roll-in of the turn: the sphere accelerating, the gantry moving
+
+
+class StallRig(Rig):
+    """A Rig whose cueing timer catches up after a stall, as the stage's loop does (it
+    runs every tick that is due, one after the other)."""
+
+    def step(self, sample=None, cueing_alive=True):
+        if sample is not None and cueing_alive:
+            self.cue.on_vehicle_state(sample, self.now)
+            if self.cue.early_tick_due(self.now):
+                self._forward(self.cue.tick(self.now, 0))
+        while cueing_alive:
+            cmd = self.cue.on_timer(self.now, 0)
+            if cmd is None:
+                break
+            self._forward(cmd)
+        a = self.drv.watchdog(self.now, 0)
+        if a is not None:
+            self.out.append(a)
+        self.now += DT
+
+
+def fly_with_stall(stall_ms: float, cfg=None, after_s: float = 1.0) -> StallRig:
+    r = StallRig(cfg)
+    r.load(maneuver("coordinated_turn", duration_s=STALL_AT_S + 2.0))
+    while r.now < STALL_AT_S:
+        r.step_real()
+    assert max(abs(w) for w in r.out[-1].wheel_speed) > 0.05  # moving when it stalls
+    n_stall = round(stall_ms * 1e-3 / DT)
+    n0 = len(r.out)
+    for _ in range(n_stall):
+        r.step(None, cueing_alive=False)  # the source's samples of the stall are lost
+    r.during_stall = r.out[n0:]  # what the drives were sent while cueing stalled
+    end = r.now + after_s
+    while r.now < end:
+        r.step_real()
+    return r
+
+
+@pytest.fixture(scope="module")
+def reference():
+    """The same flight with no stall."""
+    return fly_with_stall(0.0)
+
+
+def _by_time(r):
+    return {round(a.t_s / DT): a for a in r.out}
+
+
+@pytest.mark.parametrize("stall_ms", [10.0, 30.0])
+def test_a_stall_shorter_than_the_ride_through_is_invisible_at_the_drives(stall_ms, reference):
+    r = fly_with_stall(stall_ms)
+    rows = r.actuators()
+    check_within_limits(r.cfg, rows)  # jerk included: the ride and the way back have no step
+    flying = [a for a in r.out if a.t_s >= 1.0]
+    assert not any(a.flags & F_HELD for a in flying)
+    # a command every period, on the control grid, never twice for one time
+    k = np.array([round(a.t_s / DT) for a in flying])
+    assert np.all(np.diff(k) == 1)
+    ridden = [a for a in r.out if a.flags & F_RIDE_THROUGH]
+    assert stall_ms - 2 <= len(ridden) <= stall_ms + 1
+    # in real time too: a command a period while cueing stalled (the first one a period late)
+    assert len(r.during_stall) >= stall_ms - 1
+    assert r.drv.counters["ride_throughs"] >= 1 and r.drv.counters["holds"] == 0
+    # what the drives did is what they would have done without the stall, to well under a
+    # millimetre and a milliradian per second (the horizon is cueing's own prediction)
+    ref = _by_time(reference)
+    common = [(a, ref[round(a.t_s / DT)]) for a in flying if round(a.t_s / DT) in ref]
+    assert len(common) > 0.95 * len(flying)
+    dp = max(abs(a.axis_pos[i] - b.axis_pos[i]) for a, b in common for i in range(3))
+    dw = max(abs(a.wheel_speed[i] - b.wheel_speed[i]) for a, b in common for i in range(3))
+    assert dp < 5e-4 and dw < 5e-2
+    # and once the stream is back the drives converge onto cueing's commands (the
+    # gantry's tracking loop takes up what the prediction missed, at wn = track_wn_rad_s)
+    m = {round(c.t_s / DT): c for c in r.motion}
+    tail = [a for a in r.out[-500:] if round(a.t_s / DT) in m]
+    assert len(tail) > 400
+    err = [max(abs(a.axis_pos[i] - m[round(a.t_s / DT)].p[i]) for i in range(3)) for a in tail]
+    assert max(err[-100:]) < 1e-5 and max(err[-100:]) <= max(err[:100])
+
+
+def test_a_stall_longer_than_the_ride_through_brakes_at_its_end():
+    cfg = default_config()
+    r = fly_with_stall(60.0, cfg)
+    check_within_limits(cfg, r.actuators())
+    ridden = [i for i, a in enumerate(r.out) if a.flags & F_RIDE_THROUGH]
+    held = [i for i, a in enumerate(r.out) if a.flags & F_HELD and a.t_s > 1.0]
+    assert ridden and held
+    # braking begins right where the ride-through ends: no period without a command
+    assert held[0] == ridden[-1] + 1
+    assert len(ridden) <= cfg.stages.ride_through_ms + 1
+    # the ride-through is no longer than the watchdog's timeout would have allowed
+    assert len(ridden) <= cfg.stages.command_timeout_ms
+    assert r.drv.counters["holds"] == 1
+    # and the flight resumes after it
+    assert not any(a.flags & F_HELD for a in r.out[-200:])
+
+
+def test_the_horizon_covers_the_ride_through_from_every_command():
+    cfg = default_config()
+    h = horizon_step_ticks(cfg)
+    assert h * (HORIZON_NODES - 1) * DT >= cfg.stages.ride_through_ms * 1e-3 - 1e-12
+    r = fly_with_stall(0.0, after_s=0.5)
+    for c in r.motion[-300:]:
+        nodes = c.horizon_nodes()
+        assert nodes is not None
+        assert nodes[-1, 0] - c.t_s >= cfg.stages.ride_through_ms * 1e-3 - 1e-9
+
+
+def test_the_horizon_is_what_the_engine_will_command():
+    """The prediction against the engine itself ticking on with no new input."""
+    from atlas_cueing.engine import CueingEngine
+
+    cfg = default_config()
+    rec = maneuver("coordinated_turn", duration_s=4.0)
+    eng = CueingEngine(cfg)
+    for j in range(len(rec)):
+        if rec.t[j] > 3.5:
+            break
+        eng.push(rec.t[j], rec.f_B[j], rec.w_B[j], rec.q_NB[j])
+    tau = 0.0
+    while tau < 3.5:
+        eng.tick(tau)
+        tau += DT
+    tau -= DT
+    nodes = np.empty((HORIZON_NODES, 15))
+    eng.predict(tau, 6, nodes)
+    st_before = eng.st.copy()
+    rows = []
+    for k in range(1, 6 * HORIZON_NODES + 1):
+        rows.append(eng.tick(tau + k * DT).copy())
+    assert not np.array_equal(st_before, eng.st)  # it moved on from where predict started
+    for k in range(HORIZON_NODES):
+        row = rows[6 * (k + 1) - 1]
+        np.testing.assert_allclose(nodes[k, 0:9], row[0:9], atol=1e-12)
+        np.testing.assert_allclose(nodes[k, 9:15], row[13:19], atol=1e-12)
+
+
+def test_the_e_stop_is_immediate_during_a_ride_through():
+    r = StallRig()
+    r.load(maneuver("coordinated_turn", duration_s=5.0))
+    while r.now < STALL_AT_S:
+        r.step_real()
+    for _ in range(5):
+        r.step(None, cueing_alive=False)
+    assert r.out[-1].flags & F_RIDE_THROUGH
+    r.drv.on_estop(True)
+    r.step(None, cueing_alive=False)
+    assert r.out[-1].flags & F_HELD and r.out[-1].flags & F_ESTOP
+
+
+def test_without_a_horizon_the_watchdog_times_out_as_before():
+    cfg = default_config()
+    cfg.stages.ride_through_ms = 0.0
+    r = fly_with_stall(30.0, cfg, after_s=0.5)
+    assert all(c.horizon_step_s == 0.0 for c in r.motion)
+    assert not any(a.flags & (F_HELD | F_RIDE_THROUGH) for a in r.out if a.t_s > 1.0)
+    assert r.during_stall == []  # the drives got nothing while cueing stalled
+    r = fly_with_stall(60.0, cfg, after_s=0.5)
+    held = [a for a in r.out if a.flags & F_HELD and a.t_s > 1.0]
+    assert held and r.drv.counters["holds"] == 1
+
+
+def test_a_ride_through_is_never_longer_than_the_watchdog_and_never_twitchy():
+    from pydantic import ValidationError
+
+    data = default_config().model_dump()
+    data["stages"]["ride_through_ms"], data["stages"]["command_timeout_ms"] = 80.0, 30.0
+    cfg = type(default_config()).model_validate(data)
+    assert cfg.stages.ride_through_s == pytest.approx(0.030)  # a lost stream still brakes at 30 ms
+    r = fly_with_stall(60.0, cfg, after_s=0.2)
+    ridden = [a for a in r.out if a.flags & F_RIDE_THROUGH]
+    assert 0 < len(ridden) <= 31 and r.drv.counters["holds"] == 1
+    data["stages"]["ride_through_ms"] = 1.5  # under two periods: every jitter would brake
+    with pytest.raises(ValidationError, match="ride_through_ms"):
+        type(default_config()).model_validate(data)
