@@ -73,7 +73,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     elif args.pipeline_bench is None:
         result["pipeline"] = "not available in this installation"
     else:
-        result.update(args.pipeline_bench(cfg, duration_s=args.duration))
+        result.update(args.pipeline_bench(cfg, duration_s=args.duration, load=args.load,
+                                          control_process=args.control_process))
     if args.json:
         print(dumps(result))
     else:
@@ -111,4 +112,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--json", action="store_true")
     b.add_argument("--no-pipeline", action="store_true", help="skip the end-to-end Zenoh pipeline figures")
     b.add_argument("--duration", type=float, default=30.0, help="pipeline run length [s]")
+    b.add_argument("--load", action="store_true",
+                   help="measure the pipeline again beside one CPU hog per core (a second block, 'loaded')")
+    b.add_argument("--control-process", choices=["fused", "split", "both"], default=None,
+                   help="the control path to measure (default: the config's stages.control_process; both: "
+                        "the other one too, as a block of its own)")
     b.set_defaults(func=cmd_bench, mode=None, pipeline_bench=None)

@@ -1,9 +1,15 @@
-"""End-to-end pipeline benchmark: this process is the vehicle source at 1 kHz; cueing and
-kinematics run as their own processes; a pong process gives the one-hop baseline.
+"""End-to-end pipeline benchmark: this process is the vehicle source at 1 kHz; the control
+path runs as ``run`` would run it (one fused control process, or cueing and kinematics as
+two: ``stages.control_process``); a pong process gives the one-hop baseline.
 
 e2e latency: from the publication of a vehicle state (its stamp) to the receipt of the
-first actuator command computed from it (the first whose source_seq is that state's seq).
-zenoh_hop_us: half the round trip of a ping through a pong process, measured alongside.
+first actuator command computed from it (the first whose source_seq is that state's seq),
+p50, p99, p99.9 and max. At the drives (this process's subscriber to the actuator stream):
+``holds`` (runs of HELD commands: the drives braked), ``held_commands``,
+``ride_through_commands`` (played out of a horizon) and ``gaps_over_20ms`` (20 ms or more
+between two actuator commands). zenoh_hop_us: half the round trip of a ping through a pong
+process, measured alongside. ``--load``: the same again beside one CPU hog per core at
+normal priority.
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ import yaml
 from atlas_cueing import keys
 from atlas_cueing.config import PlatformConfig
 from atlas_cueing.frames import G0
-from atlas_cueing.messages import F_HELD, ActuatorCommand, DecodeError, Header, VehicleState
+from atlas_cueing.messages import F_HELD, F_RIDE_THROUGH, ActuatorCommand, DecodeError, Header, VehicleState
 
 from .runner import connect_args, free_ports
 from .stage import sleep_until
@@ -37,8 +43,32 @@ PING, PONG = "bench/ping", "bench/pong"
 def _percentiles(a: list[float]) -> dict[str, float]:
     x = np.asarray(a)
     if x.size == 0:
-        return {"p50": math.nan, "p99": math.nan, "max": math.nan}
-    return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)), "max": float(x.max())}
+        return {"p50": math.nan, "p99": math.nan, "p999": math.nan, "max": math.nan}
+    return {"p50": float(np.percentile(x, 50)), "p99": float(np.percentile(x, 99)),
+            "p999": float(np.percentile(x, 99.9)), "max": float(x.max())}
+
+
+def at_the_drives(arrivals: list[tuple[int, int, int, int]]) -> dict[str, int]:
+    """What the drives saw, from (receipt ns, source seq, actuator seq, flags) in arrival
+    order: hold events (runs of HELD), HELD and ridden-through commands, gaps of 20 ms or
+    more between two commands."""
+    holds = held = ridden = gaps = 0
+    prev_rx, prev_held = None, False
+    for rx, _src, _seq, flags in arrivals:
+        is_held = bool(flags & F_HELD)
+        held += is_held
+        ridden += bool(flags & F_RIDE_THROUGH)
+        holds += is_held and not prev_held
+        if prev_rx is not None and rx - prev_rx >= 20_000_000:
+            gaps += 1
+        prev_rx, prev_held = rx, is_held
+    return {"holds": holds, "held_commands": held, "ride_through_commands": ridden, "gaps_over_20ms": gaps}
+
+
+def cpu_hogs(n: int | None = None) -> list[subprocess.Popen]:
+    """One busy process per core, at normal priority: the load of ``--load``."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL)
+            for _ in range(n or os.cpu_count() or 1)]
 
 
 def pong_main(argv: list[str]) -> int:
@@ -62,21 +92,41 @@ def pong_main(argv: list[str]) -> int:
     return 0
 
 
-def bench_pipeline(cfg: PlatformConfig, duration_s: float = 30.0, rate_hz: float = 1000.0) -> dict:
+def bench_pipeline(cfg: PlatformConfig, duration_s: float = 30.0, load: bool = False,
+                   control_process: str | None = None) -> dict:
+    """The figures of ``bench``: the control path of ``cfg`` (or ``control_process``), quiet,
+    then (``load``) beside a CPU hog per core; ``control_process="both"`` measures the
+    other arrangement too, for comparison."""
+    modes = ["fused", "split"] if control_process == "both" else [control_process or cfg.stages.control_process]
+    out: dict = {}
+    for i, mode in enumerate(modes):
+        quiet = measure_pipeline(cfg, duration_s, control_process=mode)
+        block = {**quiet, "control_process": mode}
+        if load:
+            block["loaded"] = {**measure_pipeline(cfg, duration_s, control_process=mode, hogs=True),
+                               "load": f"{os.cpu_count()} CPU hogs at normal priority"}
+        if i == 0:
+            out.update(block)
+        else:
+            out[mode] = block
+    return out
+
+
+def measure_pipeline(cfg: PlatformConfig, duration_s: float = 30.0, rate_hz: float = 1000.0,
+                     control_process: str = "fused", hogs: bool = False) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="atlas-bench-"))
     cfg = cfg.model_copy(update={"platform_id": f"bench{random.getrandbits(16)}"})
     cfg_path = tmp / "bench.yaml"
     cfg_path.write_text(yaml.safe_dump(cfg.model_dump(mode="json")))
-    ports = free_ports(4)
-    eps = [f"tcp/127.0.0.1:{p}" for p in ports]  # kinematics, cueing, pong, this process
-    cmds = [
-        [sys.executable, "-m", "atlas_cueing_services", "serve", "kinematics", "--config", str(cfg_path),
-         "--zenoh-listen", eps[0], *connect_args("--zenoh-connect", eps, eps[0])],
-        [sys.executable, "-m", "atlas_cueing_services", "serve", "cueing", "--config", str(cfg_path),
-         "--zenoh-listen", eps[1], *connect_args("--zenoh-connect", eps, eps[1])],
-        [sys.executable, "-m", "atlas_cueing_services.bench_pipeline", "pong", "--config", str(cfg_path),
-         "--listen", eps[2], *connect_args("--connect", eps, eps[2])],
-    ]
+    stages = ["control"] if control_process == "fused" else ["kinematics", "cueing"]
+    ports = free_ports(len(stages) + 2)
+    eps = [f"tcp/127.0.0.1:{p}" for p in ports]  # the stages, pong, this process
+    cmds = [[sys.executable, "-m", "atlas_cueing_services", "serve", st, "--config", str(cfg_path),
+             "--state-dir", str(tmp), "--zenoh-listen", eps[i], *connect_args("--zenoh-connect", eps, eps[i])]
+            for i, st in enumerate(stages)]
+    k_pong = len(stages)
+    cmds.append([sys.executable, "-m", "atlas_cueing_services.bench_pipeline", "pong", "--config", str(cfg_path),
+                 "--listen", eps[k_pong], *connect_args("--connect", eps, eps[k_pong])])
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     procs = [subprocess.Popen(c, stdin=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env) for c in cmds]
     import logging
@@ -84,7 +134,8 @@ def bench_pipeline(cfg: PlatformConfig, duration_s: float = 30.0, rate_hz: float
     from .stage import raise_priority
 
     raise_priority(cfg.stages.nice, logging.getLogger("atlas.bench"), cfg.stages.realtime_priority)
-    arrivals: list[tuple[int, int, int]] = []  # (receipt ns, source_seq, actuator seq)
+    arrivals: list[tuple[int, int, int, int]] = []  # (receipt ns, source_seq, actuator seq, flags)
+    hog_procs: list[subprocess.Popen] = []
     stamps: dict[int, int] = {}
     cueing_status: dict = {}
     received = [0]
@@ -92,7 +143,7 @@ def bench_pipeline(cfg: PlatformConfig, duration_s: float = 30.0, rate_hz: float
     hops: list[float] = []
     lock = threading.Lock()
     try:
-        with open_session(cfg.zenoh, listen=[eps[3]], connect=eps[:3]) as s:
+        with open_session(cfg.zenoh, listen=[eps[-1]], connect=eps[:-1]) as s:
             def on_act(smp) -> None:
                 now = time.time_ns()
                 try:
@@ -101,7 +152,7 @@ def bench_pipeline(cfg: PlatformConfig, duration_s: float = 30.0, rate_hz: float
                     return
                 with lock:
                     received[0] += 1
-                    arrivals.append((now, a.source_seq, a.header.seq))
+                    arrivals.append((now, a.source_seq, a.header.seq, a.flags))
                     if not a.flags & F_HELD and a.source_stamp_ns > 0:
                         computed[0] += 1
 
@@ -128,6 +179,8 @@ def bench_pipeline(cfg: PlatformConfig, duration_s: float = 30.0, rate_hz: float
                 pub.put(VehicleState(h, seq / rate_hz, (0.0, 0.0, -G0), (0.0, 0.0, 0.0)).encode())
                 seq += 1
                 time.sleep(1.0 / rate_hz)
+            if hogs:
+                hog_procs = cpu_hogs()
             time.sleep(0.5)
             with lock:
                 arrivals.clear()
@@ -152,6 +205,9 @@ def bench_pipeline(cfg: PlatformConfig, duration_s: float = 30.0, rate_hz: float
             time.sleep(1.0 / cfg.stages.status_hz + 0.3)
             c1 = dict(cueing_status.get("counters", {}))
     finally:
+        for p in hog_procs:
+            p.kill()
+            p.wait()
         for p in procs:
             p.terminate()
         for p in procs:
@@ -165,7 +221,7 @@ def bench_pipeline(cfg: PlatformConfig, duration_s: float = 30.0, rate_hz: float
     lat: list[float] = []
     next_k = start_seq
     act_seqs = []
-    for rx, src, aseq in sorted(arrivals):
+    for rx, src, aseq, _flags in sorted(arrivals):
         act_seqs.append(aseq)
         while next_k <= src and next_k < seq:
             if next_k in stamps:
@@ -183,6 +239,7 @@ def bench_pipeline(cfg: PlatformConfig, duration_s: float = 30.0, rate_hz: float
         "vehicle_states_with_a_command": len(lat),
         "actuator_commands_received": received[0],
         "actuator_commands_lost": act_lost,
+        **at_the_drives(arrivals),
         "duration_s": duration_s,
         "zenoh_hop_us": {"p50": hop["p50"], "p99": hop["p99"]},
         "e2e_p50_over_hop_p50": e2e["p50"] / hop["p50"] if hop["p50"] else None,

@@ -16,6 +16,7 @@ from atlas_cueing.maneuvers import euler_columns, maneuver
 from atlas_cueing.messages import (
     F_HELD,
     F_LIMITED,
+    F_RIDE_THROUGH,
     F_STALE_SOURCE,
     F_WHEEL_LIMITED,
     Header,
@@ -102,7 +103,7 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
     n_checked, off = 0, []
     for a in act:
         c = by_t.get(a.t_s)
-        if c is None:
+        if c is None or a.flags & F_RIDE_THROUGH:  # played out of a horizon: a late command
             continue
         if a.flags & (F_WHEEL_LIMITED | F_LIMITED):
             off.append((np.abs(np.subtract(a.wheel_speed, c.wheels)).max(), np.abs(np.subtract(a.axis_pos, c.p)).max()))
@@ -258,7 +259,9 @@ def test_run_supervises_killed_stages_restarts_and_resumes_without_a_jump(tmp_pa
     import sys
 
     csv_path = write_maneuver(tmp_path, "coordinated_turn", 50.0)
-    cfg, cfg_path = make_config(tmp_path, pid, source={"kind": "replay", "replay_file": str(csv_path)})
+    # two processes, each killed in turn (a fused control process restarts as one)
+    cfg, cfg_path = make_config(tmp_path, pid, source={"kind": "replay", "replay_file": str(csv_path)},
+                                stages={"control_process": "split"})
     rec_dir = tmp_path / "rec"
     from atlas_cueing_services.runner import free_ports
 

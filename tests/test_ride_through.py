@@ -195,3 +195,29 @@ def test_a_ride_through_is_never_longer_than_the_watchdog_and_never_twitchy():
     data["stages"]["ride_through_ms"] = 1.5  # under two periods: every jitter would brake
     with pytest.raises(ValidationError, match="ride_through_ms"):
         type(default_config()).model_validate(data)
+
+
+def test_a_restarted_fused_control_process_resumes_where_the_drives_were_left():
+    """Both controllers start afresh (one process restarted): the drive side from its state
+    file, cueing from the drive side's state; the first command is where the drives are."""
+    from atlas_cueing.messages import F_STALE_SOURCE
+    from atlas_cueing.runtime import CueingController, DriveController
+    from atlas_cueing.runtime.drive_controller import DriveState
+    from tests.test_runtime import CUE, DRV, vs
+
+    cfg = default_config()
+    left = DriveState(p=np.array([0.21, -0.13, 0.05]), q=np.array([0.8, 0.6, 0.0, 0.0]))
+    drv = DriveController(cfg, DRV, left)
+    cue = CueingController(cfg, CUE)
+    cue.start(0.0, drv.state())
+    cue.on_vehicle_state(vs(0, 0.0), 0.0)
+    cmd = cue.on_timer(0.0, 0)
+    assert cmd is not None and not cmd.flags & F_STALE_SOURCE
+    np.testing.assert_allclose(cmd.p, left.p, atol=1e-6)
+    out = drv.on_command(cmd, 0.0, 0)
+    np.testing.assert_allclose(out.axis_pos, left.p, atol=1e-6)
+    # (a drive side that never says it was restored would have had cueing start from home)
+    fresh = CueingController(cfg, CUE)
+    fresh.start(0.0, {**drv.state(), "restored": False, "commands_seen": 0})
+    fresh.on_vehicle_state(vs(0, 0.0), 0.0)
+    assert np.abs(fresh.on_timer(0.0, 0).p).max() < 1e-6

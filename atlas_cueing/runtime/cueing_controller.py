@@ -150,8 +150,9 @@ class CueingController:
 
     def start(self, now: float, drive_state: dict | None = None) -> None:
         """Begin ticking; pick the platform up where the drives hold it, if they have been
-        driven (a restarted cueing stage)."""
-        if drive_state is not None and drive_state.get("commands_seen", 0) > 0:
+        driven (a restarted cueing stage) or started where the drives were left (a restarted
+        drive side: both, in a fused control process)."""
+        if drive_state is not None and (drive_state.get("commands_seen", 0) > 0 or drive_state.get("restored")):
             s = _platform_state(drive_state)
             if s is not None:
                 self.engine.preset(s.q, s.p, s.v, s.a, s.Omega)

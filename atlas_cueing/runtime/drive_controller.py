@@ -167,6 +167,7 @@ class DriveController:
         self.stream_id = stream_id
         self.seq = 0
         self.s = state or DriveState()
+        self.restored = state is not None  # where the drives were when this process started
         # limits in force: the config's, or on the way to them after a tighter config
         L = self.lim
         self.P_eff, self.V_eff, self.A_eff, self.J_eff = L.P.copy(), L.V.copy(), L.A.copy(), L.J.copy()
@@ -537,7 +538,7 @@ class DriveController:
     def state(self) -> dict:
         """The platform state the drives hold (for a restarted or released cueing stage)."""
         return {"t_s": self.t_s, **self.s.as_dict(), "holding": self.holding, "estop": self.estop,
-                "commands_seen": self.commands_seen}
+                "commands_seen": self.commands_seen, "restored": self.restored}
 
     def status(self) -> dict:
         return {"holding": self.holding, "commands_seen": self.commands_seen, "gaps": self.follower.gaps,

@@ -1,0 +1,67 @@
+"""A stall of the cueing process, as the drives see it: real processes, real zenoh.
+
+SIGSTOP of the cueing stage for 20 ms, several times in a flight: the drives ride through
+on the horizon, every actuator command on time and none HELD.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import time
+
+import pytest
+
+from atlas_cueing import keys
+from atlas_cueing.maneuvers import euler_columns, maneuver
+from atlas_cueing.messages import F_HELD
+from atlas_cueing.vehicle_io import write_vehicle_csv
+from tests.procs import Mesh, make_config, wait_for
+
+pytestmark = pytest.mark.process
+
+
+def test_a_20_ms_stall_of_cueing_is_invisible_at_the_drives(tmp_path):
+    pid = f"r{random.getrandbits(32):08x}"
+    cfg, cfg_path = make_config(tmp_path, pid, stages={"control_process": "split"})
+    rec = maneuver("coordinated_turn", duration_s=14.0)
+    csv_path = tmp_path / "turn.csv"
+    write_vehicle_csv(csv_path, rec, euler_columns(rec))
+    mesh = Mesh(4, cfg_path, tmp_path)
+    stalls: list[tuple[float, float]] = []  # (SIGSTOP, SIGCONT) monotonic times
+    try:
+        mesh.serve("kinematics")
+        cueing = mesh.serve("cueing")
+        _s, col = mesh.watch(cfg, {"kinematics", "cueing"}, timeout=120)
+        mesh.serve("source", "--source-file", str(csv_path), "--duration", "14")
+        k_act = keys.key(pid, keys.ACTUATOR_COMMAND)
+        drives = lambda: col.status.get("kinematics", {})  # noqa: E731
+        wait_for(lambda: drives().get("commands_seen", 0) > 3000, 90, "the flight under way")
+        # stalls of 20 ms until five of them were no longer than 30 ms (a loaded machine can
+        # keep the process stopped longer than asked; those do not count)
+        for _ in range(40):
+            t0 = time.monotonic()
+            os.kill(cueing.pid, signal.SIGSTOP)
+            time.sleep(0.02)
+            os.kill(cueing.pid, signal.SIGCONT)
+            stalls.append((t0, time.monotonic()))
+            if sum(b - a <= 0.030 for a, b in stalls) >= 5:
+                break
+            time.sleep(0.3)
+        seen = drives().get("commands_seen", 0)
+        wait_for(lambda: drives().get("commands_seen", 0) > seen + 500, 30, "commands after the stalls")
+        wait_for(lambda: drives().get("counters", {}).get("ride_throughs", 0) >= 1, 10, "ride-throughs counted")
+        with col.lock:
+            act = list(col.msgs[k_act])  # (receipt time, actuator command)
+        counters = drives().get("counters", {})
+    finally:
+        mesh.close()
+    judged = [(a, b) for a, b in stalls if b - a <= 0.030]
+    assert len(judged) >= 5, stalls
+    for a, b in judged:
+        # what the drives were sent from the stop to 200 ms after the stall
+        window = [m for t, m in act if a <= t <= b + 0.2]
+        assert len(window) >= 150, (len(window), b - a)  # commands kept coming, at the control rate
+        assert not any(m.flags & F_HELD for m in window), (b - a, mesh.log_text())
+    assert counters["ride_throughs"] >= 1
