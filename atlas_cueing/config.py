@@ -28,7 +28,7 @@ GEOMETRY_RTOL = 1e-6
 class _Model(BaseModel):
     """Base: unknown keys are refused (a typo must not silently fall back to a default)."""
 
-    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, validate_assignment=True)
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False, validate_assignment=True, strict=True)
 
 
 class RingGeometry(_Model):

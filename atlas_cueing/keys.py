@@ -17,7 +17,7 @@ STAGES = ("source", "cueing", "kinematics", "api")
 #: zenoh encodings: the fixed binary layouts of atlas_cueing.messages, schema named
 ENCODING_SCHEMA = {
     VEHICLE_STATE: "atlas-cueing/vehicle-state/v1",
-    MOTION_COMMAND: "atlas-cueing/motion-command/v1",
+    MOTION_COMMAND: "atlas-cueing/motion-command/v2",  # v2: with the horizon
     ACTUATOR_COMMAND: "atlas-cueing/actuator-command/v1",
 }
 

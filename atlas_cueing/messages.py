@@ -38,12 +38,12 @@ import numpy as np
 from .layout import Field, Layout
 
 MAGIC = b"AT"
-#: Version 2 added the motion command's horizon; version 1 messages are still read (the
-#: vehicle state and actuator command are the same in both; a version-1 motion command is
-#: one without a horizon).
-SCHEMA_VERSION = 2
-READ_VERSIONS = (1, 2)
 T_VEHICLE_STATE, T_MOTION_COMMAND, T_ACTUATOR_COMMAND = 1, 2, 3
+#: The schema version of each message type (the header's version byte): the motion
+#: command's version 2 added the horizon; the other two are as they were.
+SCHEMA_VERSIONS = {T_VEHICLE_STATE: 1, T_MOTION_COMMAND: 2, T_ACTUATOR_COMMAND: 1}
+#: The versions read of each type (a version-1 motion command is one without a horizon).
+READ_VERSIONS = {T_VEHICLE_STATE: (1,), T_MOTION_COMMAND: (1, 2), T_ACTUATOR_COMMAND: (1,)}
 PLATFORM_ID_BYTES = 16
 MAX_WHEELS = 64
 
@@ -80,7 +80,7 @@ FLAGS: tuple[tuple[int, str, str], ...] = (
 
 HEADER_TABLE = Layout("header", [
     Field("magic", 2, type="char", doc='magic `"AT"`'),
-    Field("version", type="u8", doc="schema version (2; 1 is still read)"),
+    Field("version", type="u8", doc="schema version of the message type (motion command 2, the others 1)"),
     Field("type", type="u8", doc="message type: 1 vehicle state, 2 motion command, 3 actuator command"),
     Field("platform_id", PLATFORM_ID_BYTES, type="char", doc="platform id, ASCII, NUL padded"),
     Field("stream_id", type="u32", doc="stream id: random per publisher start (a restart is a new stream)"),
@@ -288,7 +288,8 @@ class Header:
 
 
 def _pack_header(h: Header, mtype: int) -> bytes:
-    return HEADER.pack(MAGIC, SCHEMA_VERSION, mtype, _pid_bytes(h.platform_id), h.stream_id, h.seq, h.stamp_ns)
+    return HEADER.pack(MAGIC, SCHEMA_VERSIONS[mtype], mtype, _pid_bytes(h.platform_id), h.stream_id, h.seq,
+                       h.stamp_ns)
 
 
 def _finite(name: str, values) -> None:
@@ -297,8 +298,10 @@ def _finite(name: str, values) -> None:
             raise DecodeError(f"{name}: non-finite value {v}")
 
 
-def _version_error(version: int) -> DecodeError:
-    return DecodeError(f"schema version {version}, this build reads versions {', '.join(map(str, READ_VERSIONS))}")
+def _version_error(version: int, mtype: int) -> DecodeError:
+    known = READ_VERSIONS.get(mtype, ())
+    return DecodeError(f"schema version {version} of message type {mtype}, this build reads "
+                       f"{'version ' + ' and '.join(map(str, known)) if known else 'no such type'}")
 
 
 def _decode_header(buf: bytes, expect_type: int, min_len: int) -> Header:
@@ -307,10 +310,10 @@ def _decode_header(buf: bytes, expect_type: int, min_len: int) -> Header:
     magic, version, mtype, pid, stream_id, seq, stamp = HEADER.unpack_from(buf, 0)
     if magic != MAGIC:
         raise DecodeError(f"bad magic {magic!r} (expected {MAGIC!r})")
-    if version not in READ_VERSIONS:
-        raise _version_error(version)
     if mtype != expect_type:
         raise DecodeError(f"message type {mtype}, expected {expect_type}")
+    if version not in READ_VERSIONS[mtype]:
+        raise _version_error(version, mtype)
     if len(buf) < min_len:
         raise DecodeError(f"payload of {len(buf)} bytes is shorter than the {min_len} bytes of its type")
     try:
@@ -324,8 +327,8 @@ def message_type(buf: bytes) -> int:
     """The type byte of a payload (after checking magic and version)."""
     if len(buf) < HEADER.size or buf[:2] != MAGIC:
         raise DecodeError("not an atlas-cueing message")
-    if buf[2] not in READ_VERSIONS:
-        raise _version_error(buf[2])
+    if buf[2] not in READ_VERSIONS.get(buf[3], ()):
+        raise _version_error(buf[2], buf[3])
     return buf[3]
 
 

@@ -125,3 +125,16 @@ def test_a_drive_watchdog_shorter_than_three_control_periods_is_refused():
         parse_config(data)
     data["stages"]["command_timeout_ms"] = 30
     parse_config(data)
+
+
+@pytest.mark.parametrize("value", [True, "0.5", "1e3", None])
+def test_a_number_must_be_a_number(value):
+    """No coercion: `true` or `"0.5"` for a gain is a mistake to name, not a 1.0 or a 0.5."""
+    from atlas_cueing.config import default_config
+
+    data = default_config().model_dump(mode="json")
+    data["cueing"]["tilt"]["gain"] = value
+    with pytest.raises(ConfigError, match=r"cueing\.tilt\.gain"):
+        parse_config(data)
+    data["cueing"]["tilt"]["gain"] = 1  # an integer is a number
+    assert parse_config(data).cueing.tilt.gain == 1.0

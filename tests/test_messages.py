@@ -23,7 +23,7 @@ from atlas_cueing.messages import (
 )
 
 H = Header("atlas1", 0xDEADBEEF, 42, 1_700_000_000_123_456_789)
-DIGESTS_V2 = ["8b19645dde2897e1", "1aa5970f4d06890d", "4cbe1b55aa7bdc4e"]
+DIGESTS_V2 = ["f7b1542eaf7ded66", "1aa5970f4d06890d", "3da04fe138a416dd"]  # vehicle, actuator: the v1 bytes
 finite = st.floats(-1e6, 1e6, allow_nan=False)
 
 
@@ -127,9 +127,10 @@ def test_platform_id_longer_than_its_field_is_refused():
 def _golden(version: int) -> tuple[bytes, bytes, bytes]:
     """The wire bytes of :func:`vehicle`, :func:`motion` (3) and :func:`actuator` (2), packed
     by hand with the formats of a schema version (independent of the tables)."""
-    head = struct.pack("<2sBB16sIQq", b"AT", version, 0, b"atlas1".ljust(16, b"\0"), 0xDEADBEEF, 42,
+    head = struct.pack("<2sBB16sIQq", b"AT", 1, 0, b"atlas1".ljust(16, b"\0"), 0xDEADBEEF, 42,
                        1_700_000_000_123_456_789)
-    typed = lambda t: head[:3] + bytes([t]) + head[4:]  # noqa: E731
+    # the version byte is the message type's: the motion command's went to 2 with the horizon
+    typed = lambda t: head[:2] + bytes([version if t == 2 else 1, t]) + head[4:]  # noqa: E731
     v = typed(1) + struct.pack("<d3d3d4d", 12.5, 0.1, -0.2, -9.80665, 0.01, 0.02, 0.03, 1.0, 0.0, 0.0, 0.0)
     horizon = struct.pack("<2d120d", 3.25, 0.005, *(0.01 * k for k in range(120))) if version >= 2 else b""
     m = typed(2) + struct.pack("<Qqd3d3d3d4d3d3dIHH", 41, 1_700_000_000_000_000_000, 3.25, 0.1, 0.2, 0.3,
@@ -165,6 +166,8 @@ def test_version_1_messages_are_still_read():
                                horizon=tuple(0.01 * k for k in range(120))) == motion(3)
     with pytest.raises(DecodeError, match="schema version 3"):
         MotionCommand.decode(m[:2] + bytes([3]) + m[3:])
+    with pytest.raises(DecodeError, match="schema version 2 of message type 3"):
+        ActuatorCommand.decode(a[:2] + bytes([2]) + a[3:])  # an actuator command is still version 1
 
 
 def test_a_horizon_reads_as_timed_setpoints():
