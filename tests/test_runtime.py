@@ -491,3 +491,37 @@ def test_a_sustained_forger_on_the_real_stream_never_steers_the_drives():
         real += 1
         t += DT
     assert a is not None and not drv.follower.conflict and h is not None
+
+
+@pytest.mark.parametrize("field,value", [("max_sphere_rate_rad_s", 1.0), ("max_wheel_speed_rad_s", 15.0)])
+@pytest.mark.parametrize("at_s", [0.6, 0.9])
+def test_a_sphere_limit_tightened_while_accelerating_is_no_step_of_acceleration(field, value, at_s):
+    """The sphere spinning up (and then cruising at 3.9 rad/s) when the operator tightens
+    its rate or the wheels' speed below the present motion: it comes down to the new limit,
+    every wheel's acceleration changing within the jerk limit, never by a step."""
+    cfg = default_config()
+    drv = DriveController(cfg, DRV)
+    tight = cfg.model_copy(deep=True)
+    setattr(tight.drives, field, value)
+    G = drv.lim.G
+    r = np.array([0.3, 0.5, 0.81]) / np.linalg.norm([0.3, 0.5, 0.81])
+    wheel_acc, om = [], []
+    t = 0.0
+    for k in range(3000):
+        if k == round(at_s / DT):
+            drv.apply(tight)
+        s = min(3.9, 5.0 * t * t if t < 0.8 else 3.2 + 8.0 * (t - 0.8))  # |Omega| commanded
+        sd = 10.0 * t if t < 0.8 else (8.0 if s < 3.9 else 0.0)
+        Om, Omd = r * s, r * sd
+        cmd = MotionCommand(Header(PID, CUE, k, 0), 0, 0, t, (0, 0, 0), (0, 0, 0), (0, 0, 0), (1, 0, 0, 0),
+                            tuple(Om), tuple(Omd), 0, wheels=tuple(G @ Om))
+        a = drv.on_command(cmd, t, 0)
+        wheel_acc.append(a.wheel_accel)
+        om.append(float(np.linalg.norm(drv.s.Omega)))
+        t += DT
+    jerk_w = np.abs(np.diff(np.array(wheel_acc), axis=0)).max() / DT
+    # |G (d alpha)| <= max|G r| J for a change of alpha of norm <= J dt
+    assert jerk_w <= cfg.drives.max_sphere_jerk_rad_s3 * np.abs(G).sum(axis=1).max() * (1 + 1e-9)
+    assert om[-1] <= min(value, cfg.drives.max_sphere_rate_rad_s) + 1e-9 or \
+        np.abs(G @ drv.s.Omega).max() <= value + 1e-9
+    assert max(om) <= 3.9 * 1.02  # never faster than it was asked

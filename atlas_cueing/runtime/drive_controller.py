@@ -247,8 +247,20 @@ class DriveController:
             self.As_eff = max(lim.sphere_accel, self.As_eff)
             self.Js_eff = max(lim.sphere_jerk, self.Js_eff)
             self.Aw_eff = max(lim.wheel_accel, self.Aw_eff)
-        self.Vs_eff = max(lim.sphere_rate, min(self.Vs_eff - 0.5 * self.As_eff * dt, max(om, lim.sphere_rate)))
-        self.Ws_eff = max(lim.wheel_speed, min(self.Ws_eff - 0.5 * self.Aw_eff * dt, max(ws, lim.wheel_speed)))
+        # ... but never below where the sphere's speed still goes while its outward
+        # acceleration a is taken to zero within the jerk limit (a^2 / J on the braking
+        # curve of _sphere, and a tick): a limit met while accelerating is no step
+        floor, floor_w = 0.0, 0.0
+        if om > 1e-12:
+            r = s.Omega / om
+            a_out = float(s.Omega_dot @ r)
+            if a_out > 0.0:
+                floor = om + a_out * a_out / self.Js_eff + 2.0 * a_out * dt
+                floor_w = float(np.abs(G @ r).max()) * floor
+        self.Vs_eff = max(lim.sphere_rate, min(self.Vs_eff - 0.5 * self.As_eff * dt, max(om, lim.sphere_rate)),
+                          min(floor, self.Vs_eff))
+        self.Ws_eff = max(lim.wheel_speed, min(self.Ws_eff - 0.5 * self.Aw_eff * dt, max(ws, lim.wheel_speed)),
+                          min(floor_w, self.Ws_eff))
 
     # -- one drive tick -----------------------------------------------------------------------
 
