@@ -4,7 +4,10 @@ Routes (a contract): ``GET /api/v1/config``; ``GET``, ``PUT``, ``PATCH
 /api/v1/config/{section}``; ``POST /api/v1/config/validate``; ``GET
 /api/v1/config/history``; ``POST /api/v1/config/rollback/{revision}``; ``GET
 /api/v1/kinematics``; ``GET /api/v1/status``; ``POST /api/v1/safety/estop`` and
-``/release``; ``GET /api/v1/envelope``; ``GET /healthz``; a status page at ``/``.
+``/release``; ``GET /api/v1/envelope``; ``GET /healthz``; the operator console at ``/``
+(its assets under ``/console/``, its live feed ``GET /api/v1/console/stream`` as server-sent
+events, ``GET /api/v1/console/stats``, ``GET /api/v1/console/form``, and ``GET
+/api/v1/config/history/{revision}`` with the diff to the revision before it).
 
 No request gets a 500: every error is a 4xx with an :class:`ErrorBody`, and OpenAPI lists
 every status code each route returns.
@@ -34,20 +37,24 @@ from fastapi import Body, Depends, FastAPI, Header, HTTPException, Request
 from fastapi import Path as FastApiPath
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import HTMLResponse, JSONResponse
+from fastapi.responses import FileResponse, JSONResponse, StreamingResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel
 from starlette.convertors import Convertor, register_url_convertor
 from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
+from starlette.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from atlas_cueing import keys
 from atlas_cueing.atomic import atomic_write_text
 from atlas_cueing.config import LIVE_SECTIONS, SECTIONS, PlatformConfig
+from atlas_cueing.config_form import config_diff, form_fields
 from atlas_cueing.config_store import ChangeRefusedError, ConfigStore
 from atlas_cueing.jsonutil import finite_or_none
 from atlas_cueing.kinematics import geometry_from_config, report
+
+from .console import WEB_DIR, ConsoleFeed
 
 log = logging.getLogger("atlas.api")
 TOKEN_ENV = "ATLAS_CUEING_API_TOKEN"
@@ -494,41 +501,64 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
         log.warning("E-STOP released over the API")
         return bus.set_estop(False, "")
 
-    @app.get("/", response_class=HTMLResponse)
-    def page() -> str:
-        return STATUS_PAGE
+    @app.get("/api/v1/config/history/{revision}", responses=errors(404, 422))
+    def revision(revision: int) -> JSONResponse:
+        """Revision ``revision`` and ``diff``: what it changed from the revision before it."""
+        try:
+            data = store.revision_data(revision)
+            try:
+                before = store.revision_data(revision - 1)
+            except ChangeRefusedError:
+                before = None
+        except ChangeRefusedError as err:
+            return refused(err)
+        return JSONResponse({"revision": revision, "config": data,
+                             "diff": config_diff(before, data) if isinstance(before, dict) else None})
 
+    # -- the operator console -----------------------------------------------------------------
+
+    feed = ConsoleFeed(bus.session, bus.pid)
+    app.state.console = feed
+    schema = PlatformConfig.model_json_schema()
+
+    @app.get("/api/v1/console/form")
+    def console_form() -> JSONResponse:
+        """The config form: one field per editable leaf of the config (dotted path, label with
+        its unit, kind, bounds, current value), from the config model's JSON schema."""
+        with store.lock:
+            values, rev = store.current.model_dump(mode="json"), store.revision
+        return JSONResponse({"revision": rev, "fields": finite_or_none(form_fields(schema, values, LIVE_SECTIONS))},
+                            headers=etag(rev))
+
+    @app.get("/api/v1/console/geometry")
+    def console_geometry() -> JSONResponse:
+        """What the 3D view draws: the sphere, the wheels' contact points and drive directions
+        in W, and the limits the view and the plots show."""
+        with store.lock:
+            cfg = store.current
+        geo = geometry_from_config(cfg.geometry)
+        return JSONResponse(finite_or_none({
+            "sphere_radius_m": geo.sphere_radius, "contacts_m": geo.R.tolist(), "drive": geo.u.tolist(),
+            "wheel_radius_m": geo.r.tolist(), "max_wheel_speed_rad_s": cfg.drives.max_wheel_speed_rad_s,
+            "position_limit_m": list(cfg.gantry.limits.position_m),
+            "velocity_limit_m_s": list(cfg.gantry.limits.velocity_m_s)}))
+
+    @app.get("/api/v1/console/stats")
+    def console_stats() -> dict:
+        """The console feed: frames made, and per browser frames sent and dropped."""
+        return feed.stats()
+
+    @app.get("/api/v1/console/stream", include_in_schema=False)
+    async def console_stream() -> StreamingResponse:
+        """Server-sent events: one telemetry frame (JSON) at most 60 times a second."""
+        client = feed.connect()
+        return StreamingResponse(feed.events(client), media_type="text/event-stream",
+                                 headers={"Cache-Control": "no-store", "X-Accel-Buffering": "no"})
+
+    @app.get("/", include_in_schema=False)
+    def page() -> FileResponse:
+        return FileResponse(WEB_DIR / "index.html", headers={"Cache-Control": "no-store"})
+
+    app.mount("/console", StaticFiles(directory=WEB_DIR), name="console")
     app.add_middleware(BodyLimit, limit=store.current.api.max_body_bytes)
     return app
-
-
-STATUS_PAGE = """<!doctype html>
-<html><head><meta charset="utf-8"><title>atlas-cueing</title>
-<style>body{font-family:sans-serif;margin:2em;max-width:60em}table{border-collapse:collapse}
-td,th{border:1px solid #ccc;padding:.3em .6em;text-align:left}.down{color:#b00}.up{color:#070}
-#estop{font-weight:bold}pre{background:#f4f4f4;padding:1em;overflow:auto}</style></head>
-<body><h1>atlas-cueing <span id="pid"></span></h1>
-<p>Config revision <span id="rev">?</span>. E-stop: <span id="estop">?</span></p>
-<table><thead><tr><th>stage</th><th>alive</th><th>rate [Hz]</th><th>latency p50 / p99 [ms]</th>
-<th>revision</th><th>last error</th></tr></thead><tbody id="stages"></tbody></table>
-<h2>Configuration</h2><pre id="config"></pre>
-<script>
-async function refresh() {
-  const s = await (await fetch('/api/v1/status')).json();
-  document.getElementById('pid').textContent = s.platform_id;
-  document.getElementById('rev').textContent = s.revision;
-  document.getElementById('estop').textContent = s.safety.estop ? 'ENGAGED (' + s.safety.reason + ')' : 'released';
-  const rows = Object.entries(s.stages).map(([n, st]) => {
-    const lat = st.latency_us ? (st.latency_us.p50/1000).toFixed(2) + ' / ' + (st.latency_us.p99/1000).toFixed(2) : '';
-    const err = (st.last_errors || []).slice(-1)[0] || '';
-    return `<tr><td>${n}</td><td class="${st.alive ? 'up' : 'down'}">${st.alive ? 'up' : 'down'}</td>` +
-      `<td>${st.rate_hz !== undefined ? st.rate_hz.toFixed(0) : ''}</td><td>${lat}</td>` +
-      `<td>${st.config_revision ?? ''}</td><td>${err}</td></tr>`;
-  });
-  document.getElementById('stages').innerHTML = rows.join('');
-  const c = await (await fetch('/api/v1/config')).json();
-  document.getElementById('config').textContent = JSON.stringify(c.config, null, 2);
-}
-refresh(); setInterval(refresh, 1000);
-</script></body></html>
-"""
