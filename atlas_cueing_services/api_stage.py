@@ -2,16 +2,41 @@
 
 from __future__ import annotations
 
+import asyncio
+import socket
 import threading
 from pathlib import Path
 
 import uvicorn
+from uvicorn.protocols.http.auto import AutoHTTPProtocol
 
 from atlas_cueing.config_store import ConfigStore
 from atlas_cueing.envelope import MachineEnvelope
 
 from .api import Bus, create_app, resolve_token
 from .stage import Stage
+
+#: What one HTTP connection may have on its way to a client that does not read: the
+#: kernel's send buffer (Linux doubles the number asked for) and the transport's. Beyond
+#: it the console's stream drops frames for that browser (counted) instead of buffering
+#: megabytes of stale ones; the JSON API's answers are far smaller.
+SEND_BUFFER_BYTES = 32 * 1024
+TRANSPORT_HIGH_WATER_BYTES = 32 * 1024
+
+
+class BoundedSendProtocol(AutoHTTPProtocol):  # type: ignore[misc, valid-type]
+    """uvicorn's HTTP protocol with a bounded send side per connection."""
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:  # type: ignore[override]
+        sock = transport.get_extra_info("socket")
+        if sock is not None:
+            try:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, SEND_BUFFER_BYTES)
+            except OSError:  # pragma: no cover - a socket that refuses keeps the kernel's default
+                pass
+        if isinstance(transport, asyncio.WriteTransport):
+            transport.set_write_buffer_limits(high=TRANSPORT_HIGH_WATER_BYTES)
+        super().connection_made(transport)  # type: ignore[arg-type]
 
 
 class ApiStage(Stage):
@@ -34,7 +59,8 @@ class ApiStage(Stage):
         self.bus = Bus(self.session, self.pid, self.store, self.state_dir)
         self.app = create_app(self.store, self.bus, self.api_token)
         self.server = uvicorn.Server(uvicorn.Config(self.app, host=self.cfg.api.host, port=self.port,
-                                                    log_level="warning", access_log=False))
+                                                    log_level="warning", access_log=False,
+                                                    http=BoundedSendProtocol))
 
     def extra_status(self) -> dict:
         self.config_revision = self.store.revision

@@ -201,7 +201,7 @@ def test_estop_and_release_persist(api):
 
 def test_status_page_and_openapi(api):
     r = api.client.get("/")
-    assert r.status_code == 200 and "<table>" in r.text
+    assert r.status_code == 200 and 'data-testid="estop"' in r.text
     spec = api.client.get("/openapi.json").json()
     for p in ("/api/v1/config", "/api/v1/config/{section}", "/api/v1/config/validate", "/api/v1/config/history",
               "/api/v1/config/rollback/{revision}", "/api/v1/kinematics", "/api/v1/status",

@@ -131,7 +131,7 @@ function namesOf(flags) { return FLAG_BITS.filter(([b]) => flags & b).map(([, n]
 const view = { };
 function buildView(geo) {
   const el = $("view");
-  const renderer = new THREE.WebGLRenderer({ antialias: true, preserveDrawingBuffer: true });
+  const renderer = new THREE.WebGLRenderer({ antialias: false, preserveDrawingBuffer: true });
   renderer.setPixelRatio(1);
   renderer.setSize(el.clientWidth, el.clientHeight);
   renderer.setClearColor(0x20242b);
@@ -228,7 +228,9 @@ function updateView(f) {
 let lastRender = 0;
 function renderLoop(t) {
   requestAnimationFrame(renderLoop);
-  if (!view.renderer || !view.dirty || t - lastRender < 40) return;  // at most 25 renders a second
+  // at most 15 renders a second: the view stays fluid, and a browser on the machine that
+  // runs the pipeline (software WebGL, no GPU) leaves the stages their CPU
+  if (!view.renderer || !view.dirty || t - lastRender < 66) return;
   lastRender = t; view.dirty = false;
   view.renderer.render(view.scene, view.camera);
   state.renders += 1;
