@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 # Empty: the embedded default, kept (and changed over the API) in the state directory.
 CONFIG ?=
 
-.PHONY: run test test-fast lint bench clean
+.PHONY: run test test-fast lint bench clean vendor-web docs-screenshots
 
 $(BIN)/atlas-cueing: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -31,6 +31,16 @@ lint: $(BIN)/atlas-cueing
 
 bench: $(BIN)/atlas-cueing
 	$(BIN)/atlas-cueing bench --json
+
+# The operator console's browser assets, from the npm registry at the versions pinned in
+# package.json, into atlas_cueing_services/web/vendor (committed: pip install needs no npm).
+vendor-web:
+	bash tools/vendor_web.sh
+
+# docs/console-flight.png and docs/console-estop.png: the console during a JSBSim flight and
+# an e-stop (needs Debian's chromium).
+docs-screenshots: $(BIN)/atlas-cueing
+	$(BIN)/python tools/console_screenshots.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache

@@ -346,7 +346,8 @@ function onFrame(f) {
       c ? `q_WC   ${c.q.map((x) => x.toFixed(3)).join(" ")}` : "",
       g ? `gantry p [m] ${g.p.map((x) => x.toFixed(3)).join(" ")}   v [m/s] ${g.v.map((x) => x.toFixed(3)).join(" ")}` : "",
       f.wheels ? `wheels [rad/s] ${f.wheels.map((x) => x.toFixed(2)).join(" ")} (limit ${state.geometry.max_wheel_speed_rad_s})` : "",
-      f.latency_ms !== undefined ? `e2e latency ${f.latency_ms.toFixed(2)} ms · frame ${f.frame}` : "",
+      f.latency_ms !== undefined ? `e2e latency ${f.flags & (1 | 2 | 8) ? "- (held or stale: no live input)"
+        : `${f.latency_ms.toFixed(2)} ms`} · frame ${f.frame}` : "",
     ].filter(Boolean).join("\n");
     // the source stage's own count when there is one (JSBSim, FlightGear, replay), else (an
     // external source) the rate its sequence numbers advance at here
