@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -23,6 +22,7 @@ sys.path.insert(0, str(ROOT))
 from atlas_cueing_services.runner import free_ports  # noqa: E402
 from tests.browser import launch, why_no_browser  # noqa: E402
 from tests.test_api_live import _up  # noqa: E402
+from tools.plain_client import stop  # noqa: E402
 
 TOKEN = "docs-screenshot-token-0123456789"
 
@@ -71,12 +71,7 @@ def main(argv: list[str] | None = None) -> int:
             expect(page.get_by_test_id("estop-state")).to_have_text("released", timeout=30_000)
             browser.close()
     finally:
-        run.send_signal(signal.SIGTERM)
-        try:
-            run.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            run.kill()
-            run.wait()
+        stop(run)
     print(f"wrote {out / 'console-flight.png'} and {out / 'console-estop.png'}")
     return 0
 
