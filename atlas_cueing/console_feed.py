@@ -143,8 +143,13 @@ def telemetry_frame(vehicle: VehicleState | None, motion: MotionCommand | None, 
     if vehicle is not None:
         frame["vehicle"] = {"t_s": vehicle.t_s, "seq": vehicle.header.seq, "f": _r(vehicle.f_B),
                             "w": _r(vehicle.w_B), "q": _r(vehicle.q_NB, 6)}
+    q = np.asarray(motion.q_WC, dtype=float) if motion is not None else None
+    if q is not None and not np.linalg.norm(q) > 1e-6:
+        frame["errors"] = ["motion command: attitude quaternion of norm 0 (the cockpit is not shown)"]
+        motion = None
     if motion is not None:
-        R = rotation_matrix(np.asarray(motion.q_WC, dtype=float))
+        assert q is not None
+        R = rotation_matrix(q / np.linalg.norm(q))
         f_C = R.T @ (np.asarray(motion.a, dtype=float) - G_W)
         w_C = R.T @ np.asarray(motion.Omega, dtype=float)
         frame["cockpit"] = {"t_s": motion.t_s, "f": _r(f_C), "w": _r(w_C), "q": _r(motion.q_WC, 6),

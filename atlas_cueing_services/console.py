@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import asyncio
 import itertools
-import json
 import threading
 import time
 from collections.abc import AsyncIterator
@@ -24,6 +23,7 @@ import zenoh
 
 from atlas_cueing import keys
 from atlas_cueing.console_feed import DropOldestQueue, LatestMessages, RateLimiter, telemetry_frame
+from atlas_cueing.jsonutil import dumps
 
 #: At most this many frames a second to each browser.
 MAX_HZ = 60.0
@@ -61,6 +61,8 @@ class ConsoleFeed:
         self.dropped_gone = 0  # drops of browsers that have gone
         self.sent_gone = 0
         self.task: asyncio.Task | None = None
+        self.frame_errors = 0
+        self.last_error = ""
         self.subs = [session.declare_subscriber(keys.key(platform_id, k), self._listener(name))
                      for name, k in STREAMS.items()]
 
@@ -83,7 +85,7 @@ class ConsoleFeed:
         f = telemetry_frame(msgs.get("vehicle"), msgs.get("motion"), msgs.get("actuator"), time.time_ns(), recv)
         self.frames += 1
         f["frame"] = self.frames
-        return json.dumps(f, separators=(",", ":"))
+        return dumps(f, separators=(",", ":"))
 
     async def _pump(self) -> None:
         period = 1.0 / self.max_hz
@@ -91,7 +93,12 @@ class ConsoleFeed:
             await asyncio.sleep(period)
             if not self.limiter.due(time.monotonic()):
                 continue
-            text = self.frame()
+            try:
+                text = self.frame()
+            except Exception as err:  # a frame the console cannot make is skipped, never the feed
+                self.frame_errors += 1
+                self.last_error = f"{type(err).__name__}: {err}"
+                continue
             if text is None:
                 continue
             for c in list(self.clients):
@@ -134,7 +141,7 @@ class ConsoleFeed:
         return {"max_hz": self.max_hz, "queue_frames": self.queue_len, "frames": self.frames, "clients": clients,
                 "dropped_total": self.dropped_gone + sum(c["dropped"] for c in clients),
                 "sent_total": self.sent_gone + sum(c["sent"] for c in clients), "received": received,
-                "undecodable": bad}
+                "undecodable": bad, "frame_errors": self.frame_errors, "last_error": self.last_error or None}
 
     def close(self) -> None:
         for s in self.subs:

@@ -82,6 +82,9 @@ def test_the_frame_gives_the_cockpit_specific_force_and_rate_in_cockpit_axes():
     f = telemetry_frame(None, _motion(q=(0.0, 1.0, 0.0, 0.0)), None, 0)
     assert f["cockpit"]["f"] == pytest.approx([0.0, 0.0, G0])
     assert "gantry" not in f and f["flags"] == 0
+    # a command no attitude can be read from: said, and the rest of the frame still made
+    f = telemetry_frame(veh, _motion(q=(0.0, 0.0, 0.0, 0.0)), act, 0)
+    assert "cockpit" not in f and "norm 0" in f["errors"][0] and f["wheels"] == [1.0, -2.0, 3.0]
 
 
 def test_latest_messages_decode_through_messages_and_skip_what_does_not():

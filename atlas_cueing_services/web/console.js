@@ -116,6 +116,7 @@ function renderBanner() {
       for (const n of namesOf(f.cockpit.flags)) if (!f.flag_names.includes(n) && n !== "ESTOP") chips.push([n === "STALE_SOURCE" ? "STALE" : n, "warn"]);
     }
   }
+  if (f && f.errors) chips.push(["BAD DATA", "bad"]);  // e.g. a command no attitude can be read from
   if (!chips.length) chips.push(["OK", ""]);
   $("banner").replaceChildren(...chips.map(([t, cls]) => {
     const s = document.createElement("span");
