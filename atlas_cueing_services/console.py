@@ -1,12 +1,13 @@
 """The operator console's live feed: the api stage listens to the three streams and sends
 each browser at most ``MAX_HZ`` telemetry frames a second as server-sent events.
 
-The zenoh callbacks only keep the newest payload of each stream (no decoding at the
-streams' 1 kHz); a pump on the api's event loop makes one frame at most ``MAX_HZ`` times a
-second (decoded through ``atlas_cueing.messages``, built by ``atlas_cueing.console_feed``)
-and puts it in every browser's bounded queue, which drops the oldest frame (counted) when
-the browser does not read: a slow or stalled browser costs the pipeline nothing, and the
-publishers drop rather than block for the api's subscribers anyway.
+It subscribes only while a browser watches. The zenoh callbacks only keep the newest
+payload of each stream (no decoding at the streams' 1 kHz); a pump on the api's event
+loop makes one frame at most ``MAX_HZ`` times a second (decoded through
+``atlas_cueing.messages``, built by ``atlas_cueing.console_feed``) and puts it in every
+browser's bounded queue, which drops the oldest frame (counted) when the browser does not
+read: a slow or stalled browser costs the pipeline nothing, and the publishers drop rather
+than block for the api's subscribers anyway.
 """
 
 from __future__ import annotations
@@ -63,8 +64,8 @@ class ConsoleFeed:
         self.task: asyncio.Task | None = None
         self.frame_errors = 0
         self.last_error = ""
-        self.subs = [session.declare_subscriber(keys.key(platform_id, k), self._listener(name))
-                     for name, k in STREAMS.items()]
+        self.session, self.pid = session, platform_id
+        self.subs: list = []
 
     def _listener(self, stream: str):
         def on(sample: zenoh.Sample) -> None:  # zenoh's thread: keep the bytes, nothing more
@@ -106,8 +107,23 @@ class ConsoleFeed:
                 c.ready.set()
         self.task = None
 
+    def _listen(self, on: bool) -> None:
+        """Subscribe to the streams while a browser watches, and only then: with no console
+        open the api stage costs the control path nothing (no extra subscriber for the
+        publishers to serve). A browser that comes later sees nothing older than itself."""
+        if on and not self.subs:
+            self.subs = [self.session.declare_subscriber(keys.key(self.pid, k), self._listener(name))
+                         for name, k in STREAMS.items()]
+        elif not on and self.subs:
+            for sub in self.subs:
+                sub.undeclare()
+            self.subs = []
+            with self.lock:
+                self.latest.payloads.clear()
+
     def connect(self) -> Client:
         c = Client(self.queue_len)
+        self._listen(True)
         self.clients.add(c)
         if self.task is None:
             self.task = asyncio.get_running_loop().create_task(self._pump())
@@ -118,6 +134,8 @@ class ConsoleFeed:
             self.clients.discard(c)
             self.dropped_gone += c.queue.dropped
             self.sent_gone += c.sent
+        if not self.clients:
+            self._listen(False)
 
     async def events(self, c: Client) -> AsyncIterator[str]:
         """The server-sent events of one browser, until it goes."""
@@ -144,5 +162,4 @@ class ConsoleFeed:
                 "undecodable": bad, "frame_errors": self.frame_errors, "last_error": self.last_error or None}
 
     def close(self) -> None:
-        for s in self.subs:
-            s.undeclare()
+        self._listen(False)

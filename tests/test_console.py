@@ -136,6 +136,15 @@ def test_the_3d_view_renders_and_follows_the_platform_and_the_plots_update(fligh
         "(g0) => atlasConsole.viewSignature().grid.some((v, i) => Math.abs(v - g0[i]) > 24)", arg=sig["grid"],
         timeout=45_000)
     assert page.evaluate("atlasConsole.lastFrame.cockpit.q") != q0
+    # orbit with the mouse
+    cam0 = page.evaluate("atlasConsole.cameraPosition()")
+    box = page.get_by_test_id("view3d").bounding_box()
+    page.mouse.move(box["x"] + box["width"] / 2, box["y"] + box["height"] / 2)
+    page.mouse.down()
+    page.mouse.move(box["x"] + box["width"] / 2 + 120, box["y"] + box["height"] / 2 + 30, steps=8)
+    page.mouse.up()
+    cam1 = page.evaluate("atlasConsole.cameraPosition()")
+    assert max(abs(a - b) for a, b in zip(cam0, cam1, strict=True)) > 0.5, (cam0, cam1)
     for key in ("force", "rate", "position", "velocity", "wheels", "latency"):
         plot = page.get_by_test_id(f"plot.{key}")
         n0 = int(plot.get_attribute("data-updates"))
@@ -218,9 +227,13 @@ def test_an_invalid_value_is_shown_at_its_field_and_changes_nothing_a_valid_one_
     assert after["revision"] == rev0 + 1 and after["config"]["cueing"]["tilt"]["gain"] == 0.8
     wait_for(lambda: flight.rec.status.get("cueing", {}).get("config_revision") == rev0 + 1, 30,
              "the cueing stage on the new revision")
-    # the revision history shows what it changed
+    # the revision history shows what it changed, and rolls back
     page.get_by_test_id(f"diff.{rev0 + 1}").click()
     expect(page.get_by_test_id("diff")).to_contain_text("cueing.tilt.gain: 1 → 0.8")
+    page.get_by_test_id(f"rollback.{rev0}").click()
+    expect(page.get_by_test_id("control-msg")).to_contain_text(f"rolled back to {rev0}: revision {rev0 + 2}")
+    expect(gain).to_have_value("1")
+    assert httpx.get(flight.url + "/api/v1/config").json()["config"]["cueing"]["tilt"]["gain"] == 1.0
 
 
 def test_the_estop_button_engages_and_release_releases(flight):

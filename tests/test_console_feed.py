@@ -69,7 +69,9 @@ def test_the_feed_sends_decoded_frames_and_a_reader_that_stops_only_loses_old_on
         feed.disconnect(stalled)
         return got, st, feed.stats()
 
+    assert feed.subs == []  # nobody watches: no subscriber
     got, st, after = asyncio.run(run())
+    assert feed.subs == [] and feed.latest.payloads == {}  # the last one left: none again
     feed.close()
     assert all(g["vehicle"]["f"][2] == pytest.approx(-G0) and g["wheels"] == [0.5, 0.5, 0.5] for g in got)
     xs = [g["gantry"]["p"][0] for g in got]

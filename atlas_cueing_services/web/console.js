@@ -238,6 +238,8 @@ function renderLoop(t) {
 }
 requestAnimationFrame(renderLoop);
 
+state.cameraPosition = () => (view.camera ? view.camera.position.toArray() : null);
+
 // A small fingerprint of the 3D canvas: how many pixels differ from the background, and a
 // coarse 16 x 16 luminance grid (the tests compare two of them).
 state.viewSignature = () => {
