@@ -9,6 +9,7 @@ from __future__ import annotations
 import random
 import socket
 import threading
+import time
 from dataclasses import dataclass, field
 
 import httpx
@@ -159,7 +160,7 @@ def test_a_browser_that_stops_reading_changes_nothing_for_the_pipeline(flight):
     """A client of the stream that never reads (a tiny receive window, no recv) is dropped
     frames, counted; the drives get one command per control tick all along, none held."""
     before = {c["id"] for c in flight.stats()["clients"]}
-    frames0 = flight.page.evaluate("atlasConsole.frames")
+    frames0, t_start = flight.page.evaluate("atlasConsole.frames"), time.monotonic()
     i0 = flight.rec.count()
     gaps0 = flight.rec.status["kinematics"]["gaps"]
     host, port = flight.url.removeprefix("http://").split(":")
@@ -177,9 +178,13 @@ def test_a_browser_that_stops_reading_changes_nothing_for_the_pipeline(flight):
         window = flight.rec.since(i0)
         gaps1 = flight.rec.status["kinematics"]["gaps"]
         st = stalled()
-        frames1 = flight.page.evaluate("atlasConsole.frames")
+        frames1, t_end = flight.page.evaluate("atlasConsole.frames"), time.monotonic()
     finally:
         sock.close()
+    # what was measured (`pytest -s`; reported, never asserted on: wall-clock rates are no test)
+    print(f"\nstalled client: offered {st['offered']}, sent {st['sent']}, dropped {st['dropped']}, queued "
+          f"{st['queued']}; the page got {frames1 - frames0} frames in {t_end - t_start:.1f} s; "
+          f"{len(window)} actuator commands, {sum(1 for a in window if a[2] & F_HELD)} HELD")
     # the stalled client was offered frames, and they piled up at it and were dropped
     assert st["offered"] >= st["dropped"] + st["sent"] - 1 and st["queued"] <= flight.stats()["queue_frames"]
     # the reading browser kept getting frames meanwhile
