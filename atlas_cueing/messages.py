@@ -166,6 +166,7 @@ ACTUATOR_BODY = struct.Struct(ACTUATOR_TABLE.struct_format())
 CSV_LEAD = ("t_s", "source_seq", "flags")
 _DERIVED = ("n", "reserved")  # on the wire, not attributes: the wheel count and a zero
 _NOT_RECORDED = ("horizon_t0_s", "horizon_step_s", "horizon")  # a prediction, not what was commanded
+_LATER = ("horizon_t0_s", "horizon_step_s", "horizon")  # motion command version 2
 
 
 def csv_fields(table: Layout) -> tuple[str, ...]:
@@ -266,9 +267,11 @@ class _Codec:
         return out
 
     def check(self, cls: type) -> None:
-        """The dataclass declares exactly the table's fields, in table order (after the header)."""
+        """The dataclass declares exactly the table's fields, in table order (after the header;
+        fields added by a later version, with defaults, last)."""
         names = [f.name for f in dataclasses.fields(cls)]
-        if names[0] != "header" or names[1:] != self.attrs:
+        later = [a for a in self.attrs if a in _LATER]
+        if names[0] != "header" or names[1:] != [a for a in self.attrs if a not in _LATER] + later:
             raise TypeError(f"{cls.__name__} fields {names[1:]} do not match the {self.kind} table {self.attrs}")
 
 
@@ -395,10 +398,11 @@ class MotionCommand:
     Omega: tuple
     Omega_dot: tuple
     flags: int = 0
+    wheels: tuple = field(default_factory=tuple)
+    # last here (on the wire: before the wheels), so that a positional call of version 1 reads the same
     horizon_t0_s: float = 0.0
     horizon_step_s: float = 0.0
     horizon: tuple = NO_HORIZON
-    wheels: tuple = field(default_factory=tuple)
 
     @staticmethod
     def size(n: int) -> int:

@@ -97,6 +97,7 @@ class Stage:
     def fetch_live_config(self, timeout: float = 1.0) -> None:
         """A stage that starts after the api takes the current config and e-stop state (and
         one that started before it, as soon as it answers)."""
+        assert self.session is not None
         try:
             for r in self.session.get(keys.config(self.pid, "*"), timeout=timeout):
                 if r.ok is not None:
