@@ -286,9 +286,10 @@ class StagesConfig(_Model):
     nice: int = Field(default=-10, ge=-20, le=19)
     #: SCHED_RR priority of the control stages (0: normal scheduling). Needs the privilege.
     realtime_priority: int = Field(default=0, ge=0, le=99)
-    #: ``run``: cueing and the drive side in one process (fused: no hop between them, the
-    #: lower latency and fewer holds) or two (split: the drive side on its own host).
-    control_process: Literal["fused", "split"] = "fused"
+    #: ``run``: cueing and the drive side as two processes (split: the drive side's
+    #: watchdog brakes when cueing stalls or dies; the drive side may be on its own host)
+    #: or one (fused: no zenoh hop between them, but one stall or crash stops both).
+    control_process: Literal["fused", "split"] = "split"
 
 
 class DrivesConfig(_Model):

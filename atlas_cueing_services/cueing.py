@@ -62,7 +62,9 @@ class CueingStage(Stage):
             now = time.monotonic()
             self.ctrl.on_payload(payload, now)
             if self.ctrl.early_tick_due(now):
-                self._send(self.ctrl.tick(now, time.time_ns()))
+                cmd = self.ctrl.tick(now, time.time_ns())
+                if cmd is not None:
+                    self._send(cmd)
 
     def _send(self, cmd: MotionCommand) -> None:
         if self.drive is not None:

@@ -82,17 +82,27 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
     assert np.all(np.diff(seq) >= 1) and len(motion) >= 0.995 * (seq[-1] - seq[0] + 1)
     np.testing.assert_allclose(np.diff([c.t_s for c in motion]), np.diff(seq) * DT, atol=1e-9)
     # the live stage computed exactly what the core computes from the same input, pushed
-    # when it arrived (source_seq + 1 samples before each tick); judged up to the first
-    # message this subscriber missed (the reference needs every input and every tick)
+    # when it arrived (source_seq + 1 samples before each tick). A tick not seen (this
+    # subscriber missed it, or the stage caught it up unsent after a late wake) is in the
+    # reference with the input of the ticks around it when they agree; judged up to the
+    # first tick where they do not (the reference needs every input and every tick)
     vseq = np.array([v.header.seq for v in states])
     n_states = int(np.flatnonzero(np.diff(vseq) != 1)[0]) + 1 if np.any(np.diff(vseq) != 1) else len(states)
     lseq = np.array([c.header.seq for c in live])
-    n_ticks = int(np.flatnonzero(np.diff(lseq) != 1)[0]) + 1 if np.any(np.diff(lseq) != 1) else len(live)
-    n_ticks = next((k for k, c in enumerate(live[:n_ticks]) if c.source_seq + 1 > n_states), n_ticks)
-    assert n_ticks >= 2000, (n_ticks, n_states)  # at least 2 s of flight judged exactly
-    pushed = np.array([c.source_seq + 1 for c in live[:n_ticks]])
+    judged = len(live)
+    for k in np.flatnonzero(np.diff(lseq) != 1):
+        if live[k].source_seq != live[k + 1].source_seq:
+            judged = int(k) + 1
+            break
+    judged = next((k for k, c in enumerate(live[:judged]) if c.source_seq + 1 > n_states), judged)
+    n_ticks = int(lseq[judged - 1] - lseq[0]) + 1
+    assert judged >= 2000, (judged, n_states)  # at least 2 s of flight judged exactly
+    pushed = np.empty(n_ticks, dtype=int)
+    for k in range(judged):  # each tick from a seen one to the next: the seen one's input
+        end = lseq[k + 1] - lseq[0] if k + 1 < judged else n_ticks
+        pushed[lseq[k] - lseq[0]:end] = live[k].source_seq + 1
     ref = stream(cfg, recording_of(states[:n_states]), pushed_by_tick=pushed, n_ticks=n_ticks)
-    np.testing.assert_allclose(motion_rows(live[:n_ticks]), ref[:, 1:], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(motion_rows(live[:judged]), ref[lseq[:judged] - lseq[0], 1:], rtol=0, atol=1e-9)
     # the drives got those commands through the drive-side check unchanged, but for those it
     # had to smooth (the first ones: the drives start at rest while the turn is already
     # running; and steps of angular acceleration the jitter of live input makes, beyond the

@@ -14,9 +14,9 @@ import pytest
 
 from atlas_cueing.config import default_config
 from atlas_cueing.maneuvers import maneuver
-from atlas_cueing.messages import F_ESTOP, F_HELD, F_RIDE_THROUGH, HORIZON_NODES
+from atlas_cueing.messages import F_ESTOP, F_HELD, F_RIDE_THROUGH, HORIZON_NODES, MotionCommand
 from atlas_cueing.runtime.cueing_controller import horizon_step_ticks
-from tests.test_runtime import DT, Rig, check_within_limits
+from tests.test_runtime import DT, Rig, check_within_limits, vs
 
 STALL_AT_S = 3.5  # mid roll-in of the turn: the sphere accelerating, the gantry moving
 
@@ -75,13 +75,15 @@ def test_a_stall_shorter_than_the_ride_through_is_invisible_at_the_drives(stall_
     check_within_limits(r.cfg, rows)  # jerk included: the ride and the way back have no step
     flying = [a for a in r.out if a.t_s >= 1.0]
     assert not any(a.flags & F_HELD for a in flying)
-    # a command every period, on the control grid, never twice for one time
+    # on the control grid, never twice for one time, never back; where the ride begins (2.5
+    # periods after the last command: one tick here, a millisecond a step) and where the
+    # stream comes back, the control time may pass over a period or two, never more
     k = np.array([round(a.t_s / DT) for a in flying])
-    assert np.all(np.diff(k) == 1)
+    assert np.all(np.diff(k) >= 1) and np.all(np.diff(k) <= 3) and np.sum(np.diff(k) > 1) <= 2
     ridden = [a for a in r.out if a.flags & F_RIDE_THROUGH]
-    assert stall_ms - 2 <= len(ridden) <= stall_ms + 1
-    # in real time too: a command a period while cueing stalled (the first one a period late)
-    assert len(r.during_stall) >= stall_ms - 1
+    assert stall_ms - 3 <= len(ridden) <= stall_ms + 1
+    # in real time too: a command a period while cueing stalled (the first ones 2.5 late)
+    assert len(r.during_stall) >= stall_ms - 3
     assert r.drv.counters["ride_throughs"] >= 1 and r.drv.counters["holds"] == 0
     # what the drives did is what they would have done without the stall, to well under a
     # millimetre and a milliradian per second (the horizon is cueing's own prediction)
@@ -203,7 +205,7 @@ def test_a_restarted_fused_control_process_resumes_where_the_drives_were_left():
     from atlas_cueing.messages import F_STALE_SOURCE
     from atlas_cueing.runtime import CueingController, DriveController
     from atlas_cueing.runtime.drive_controller import DriveState
-    from tests.test_runtime import CUE, DRV, vs
+    from tests.test_runtime import CUE, DRV
 
     cfg = default_config()
     left = DriveState(p=np.array([0.21, -0.13, 0.05]), q=np.array([0.8, 0.6, 0.0, 0.0]))
@@ -221,3 +223,120 @@ def test_a_restarted_fused_control_process_resumes_where_the_drives_were_left():
     fresh.start(0.0, {**drv.state(), "restored": False, "commands_seen": 0})
     fresh.on_vehicle_state(vs(0, 0.0), 0.0)
     assert np.abs(fresh.on_timer(0.0, 0).p).max() < 1e-6
+
+
+class DelayRig(StallRig):
+    """Time in steps of 0.1 ms; motion commands reach the drives ``delay`` after they were
+    made (a link whose latency can change); the drives' watchdog runs every step."""
+
+    SUB = 1e-4
+
+    def __init__(self, cfg=None):
+        super().__init__(cfg)
+        self.delay = 0.0
+        self.in_flight: list[tuple[float, object]] = []
+        self.emitted: list[tuple[float, object]] = []  # (time, actuator command)
+
+    def _forward(self, cmd):
+        if cmd is not None:
+            self.motion.append(cmd)
+            self.in_flight.append((self.now + self.delay, cmd))
+
+    def sub_step(self, sample=None, cueing_alive=True):
+        if sample is not None and cueing_alive:
+            self.cue.on_vehicle_state(sample, self.now)
+            if self.cue.early_tick_due(self.now):
+                self._forward(self.cue.tick(self.now, 0))
+        if cueing_alive:
+            self._forward(self.cue.on_timer(self.now, 0))
+        due = [c for t, c in self.in_flight if t <= self.now + 1e-12]
+        self.in_flight = [(t, c) for t, c in self.in_flight if t > self.now + 1e-12]
+        for c in due:
+            a = self.drv.on_command(MotionCommand.decode(c.encode()), self.now, 0)
+            if a is not None:
+                self.out.append(a)
+                self.emitted.append((self.now, a))
+        a = self.drv.watchdog(self.now, 0)
+        if a is not None:
+            self.out.append(a)
+            self.emitted.append((self.now, a))
+        self.now += self.SUB
+
+    def fly_until(self, t_end, cueing_alive=lambda now: True):
+        rec = self.rec
+        while self.now < t_end:
+            s = None
+            while self.j < len(rec) and rec.t[self.j] <= self.now - self.rec_t0 + 1e-12:
+                j = self.j
+                s = vs(self.seq, self.t_base + rec.t[j], rec.f_B[j], rec.w_B[j], rec.q_NB[j])
+                self.seq += 1
+                self.j += 1
+            self.sub_step(s, cueing_alive(self.now))
+
+
+def _judge_wall(r, t_from):
+    """The actuator commands from t_from on: never back in control time, never two in a
+    tenth of a period, the most that arrived in one millisecond."""
+    em = [(t, a) for t, a in r.emitted if t >= t_from]
+    ts = np.array([a.t_s for _, a in em])
+    wall = np.array([t for t, _ in em])
+    per_ms = np.bincount(((wall - wall[0]) / DT).astype(int)).max()
+    return ts, wall, per_ms
+
+
+def test_a_step_of_link_latency_is_no_brake():
+    """The link's latency goes up by 0.8 ms mid-turn while cueing is on time: the drives
+    ride a tick or two, then follow the (later) commands again; never HELD."""
+    r = DelayRig()
+    r.load(maneuver("coordinated_turn", duration_s=6.0))
+    r.fly_until(3.5)
+    r.delay = 0.8e-3
+    r.fly_until(4.5)
+    after = [a for t, a in r.emitted if t > 3.5]
+    assert not any(a.flags & F_HELD for a in after)
+    assert r.drv.counters["holds"] == 0
+    ts, _wall, per_ms = _judge_wall(r, 3.4)
+    assert np.all(np.diff(ts) > 0) and per_ms <= 2
+    # followed again: the last half second is all real commands
+    assert not any(a.flags & F_RIDE_THROUGH for t, a in r.emitted if t > 4.0)
+    check_within_limits(r.cfg, r.actuators())
+
+
+@pytest.mark.parametrize("stall_ms", [45.0, 100.0])
+def test_after_a_hold_time_never_steps_back_and_nothing_is_replayed_at_once(stall_ms):
+    r = DelayRig()
+    r.load(maneuver("coordinated_turn", duration_s=6.0))
+    r.fly_until(3.5)
+    t0 = r.now
+    r.fly_until(t0 + stall_ms * 1e-3, cueing_alive=lambda now: False)
+    r.fly_until(t0 + 1.0)
+    assert r.drv.counters["holds"] == 1
+    ts, _wall, per_ms = _judge_wall(r, t0 - 0.1)
+    assert np.all(np.diff(ts) > 0), "control time stepped back"
+    assert per_ms <= 2, f"{per_ms} actuator commands in one millisecond"
+    check_within_limits(r.cfg, r.actuators())
+    assert not any(a.flags & F_HELD for t, a in r.emitted if t > t0 + stall_ms * 1e-3 + 0.1)
+
+
+def test_a_late_command_without_a_horizon_mid_ride_does_not_silence_the_drives():
+    r = StallRig()
+    r.load(maneuver("coordinated_turn", duration_s=6.0))
+    while r.now < STALL_AT_S:
+        r.step_real()
+    for _ in range(5):
+        r.step(None, cueing_alive=False)
+    last = r.motion[-1]
+    n0 = len(r.out)
+    # an old command of the stream, without a horizon, arrives mid-ride
+    import dataclasses
+
+    from atlas_cueing.messages import NO_HORIZON
+
+    stale = dataclasses.replace(last, horizon_step_s=0.0, horizon=NO_HORIZON)
+    stale.header = dataclasses.replace(last.header, seq=last.header.seq + 1)
+    r.drv.on_command(stale, r.now, 0)
+    for _ in range(60):
+        r.step(None, cueing_alive=False)
+    sent = r.out[n0:]
+    assert len(sent) >= 57  # a command every period: ridden through, then HELD at its end
+    assert any(a.flags & F_RIDE_THROUGH for a in sent) and sent[-1].flags & F_HELD

@@ -65,3 +65,30 @@ def test_a_20_ms_stall_of_cueing_is_invisible_at_the_drives(tmp_path):
         assert len(window) >= 150, (len(window), b - a)  # commands kept coming, at the control rate
         assert not any(m.flags & F_HELD for m in window), (b - a, mesh.log_text())
     assert counters["ride_throughs"] >= 1
+
+
+def test_a_fused_control_process_is_both_stages_to_everyone_else(tmp_path):
+    """``serve control``: cueing and the drive side in one process. Both stages are alive
+    and report, both streams are published, the drives follow cueing's commands."""
+    pid = f"f{random.getrandbits(32):08x}"
+    cfg, cfg_path = make_config(tmp_path, pid, stages={"control_process": "fused"})
+    rec = maneuver("coordinated_turn", duration_s=8.0)
+    csv_path = tmp_path / "turn.csv"
+    write_vehicle_csv(csv_path, rec, euler_columns(rec))
+    mesh = Mesh(3, cfg_path, tmp_path)
+    try:
+        control = mesh.serve("control")
+        _s, col = mesh.watch(cfg, {"kinematics", "cueing"}, timeout=120)
+        mesh.serve("source", "--source-file", str(csv_path), "--duration", "8")
+        wait_for(lambda: col.status.get("kinematics", {}).get("commands_seen", 0) > 2000, 90, "the flight")
+        status = dict(col.status)
+        motion = col.get(keys.key(pid, keys.MOTION_COMMAND))
+        act = col.get(keys.key(pid, keys.ACTUATOR_COMMAND))
+    finally:
+        mesh.close()
+    assert status["kinematics"]["pid"] == status["cueing"]["pid"] == control.pid
+    assert len(motion) > 2000 and len(act) > 2000
+    by_t = {c.t_s: c for c in motion}
+    followed = [a for a in act if a.t_s in by_t and not a.flags & F_HELD]
+    assert len(followed) > 1500
+    assert all(a.source_seq == by_t[a.t_s].source_seq for a in followed)

@@ -68,6 +68,9 @@ REANCHOR_AHEAD_S = 0.5
 REFUSALS_RESTART_S = 0.25
 #: Vehicle samples a second admitted from the source (floods beyond it are refused).
 MAX_SOURCE_RATE_HZ = 4000.0
+#: Ticks a stalled controller catches up on (computed, not sent) before it gives up and
+#: lets its clock lag (an overrun).
+MAX_CATCH_UP_TICKS = 1000
 #: A motion command beyond these is not a cue but a fault: recover [rad/s], [x stroke].
 SANE_OMEGA_RAD_S = 50.0
 SANE_STROKE = 1.5
@@ -171,16 +174,36 @@ class CueingController:
         cmd = None
         ticking = self.engine.has_input or self.braking is not None
         if self.live and now >= self.deadline and ticking and self.tau0 is not None:
-            self.check_stale(now)
-            if self.stale and self.engine.has_input:
-                self.push_neutral()
-            cmd = self.tick(now, wall_ns)
+            # behind (this process stalled): the ticks it missed are computed but not sent,
+            # and only the newest is (the drives rode through the gap on the horizon: a burst
+            # of commands for times they already passed would be replayed at once)
+            cmd = self._timer_tick(now, wall_ns)
         elif not ticking:
             self.deadline = now + self.dt
         if now - self.deadline > 0.05:
             self.counters["overruns"] += 1
             self.deadline = now
         return cmd
+
+    def _timer_tick(self, now: float, wall_ns: int) -> MotionCommand | None:
+        self.check_stale(now)
+        if self.stale and self.engine.has_input:
+            self.push_neutral()
+        return self.tick(now, wall_ns)
+
+    def _catch_up(self, now: float, wall_ns: int) -> None:
+        """Behind (this process stalled): the ticks missed are computed but not sent, and
+        only the newest is (the drives rode through the gap on the horizon; a burst of
+        commands for times they already passed would be replayed at once)."""
+        missed = 0
+        while now >= self.deadline + self.dt and missed < MAX_CATCH_UP_TICKS:
+            self.check_stale(now)
+            if self.stale and self.engine.has_input:
+                self.push_neutral()
+            self.tick(now, wall_ns, send=False)
+            missed += 1
+        if missed:
+            self.counters["ticks_caught_up"] += missed
 
     # -- input -------------------------------------------------------------------------------
 
@@ -263,6 +286,7 @@ class CueingController:
         if t <= self.last_pushed_t:
             return self._refuse("time_not_increasing", f"vehicle time {vs.t_s:.6f} s does not increase", now)
         self.engine.push(t, z[:3], z[3:], np.asarray(vs.q_NB))
+        self._horizon_k = self.k  # predicted again from the new input at the next tick
         self.last_pushed_t = t
         self.last_rx = now
         self.last_sample = (vs.t_s, z)
@@ -332,8 +356,11 @@ class CueingController:
         self.braking = good
         self.recover_pending = True
 
-    def tick(self, now: float, wall_ns: int) -> MotionCommand:
-        """One control tick; the next deadline moves one period."""
+    def tick(self, now: float, wall_ns: int, send: bool = True) -> MotionCommand | None:
+        """One control tick; the next deadline moves one period. ``send=False``: a tick
+        caught up on after a stall, computed and not sent (its seq skipped)."""
+        if send:
+            self._catch_up(now, wall_ns)
         tau = self.tau
         flags = F_STALE_SOURCE if self.stale else 0
         horizon = None
@@ -360,6 +387,11 @@ class CueingController:
                 row = self._brake_row()
                 flags |= F_STALE_SOURCE
                 self._horizon = None
+        if not send:  # its seq is skipped: the stream shows a tick not sent
+            self.seq += 1
+            self.k += 1
+            self.deadline += self.dt
+            return None
         h = Header(self.pid, self.stream_id, self.seq, wall_ns)
         cmd = MotionCommand.from_row(h, self.src_seq, self.src_stamp, tau, row, flags, horizon)
         if not self.stale and self.src_seq != self._latency_seq:

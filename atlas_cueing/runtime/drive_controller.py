@@ -60,8 +60,15 @@ MAX_MAGNITUDE = 1e4
 #: rate (a flood beyond it is refused and counted).
 FLOOD_FACTOR = 1.5
 
-#: A command this late (in periods past the previous one) is ridden through.
-LATE_PERIODS = 1.5
+#: A command this late (in periods past the previous one) is ridden through: cueing's ticks
+#: may come up to two periods apart (one runs early when input arrives), half a period of
+#: jitter on top.
+LATE_PERIODS = 2.5
+
+#: A command for a control time the drives are already past is late (not followed: time
+#: would step back, and a catch-up burst would be replayed at once); a stream whose commands
+#: stay late this long [s] runs on a clock behind the drives', and is followed from then on.
+LATE_ACCEPT_S = 0.01
 
 #: A ride-through this long (in ticks) or longer is logged (shorter ones are counted).
 LOG_RIDE_TICKS = 5
@@ -197,6 +204,9 @@ class DriveController:
         self.ride_since: float | None = None
         self.ride_ticks = 0
         self._next_ride = math.inf
+        self._followed_stream: int | None = None
+        self._late_since: float | None = None
+        self._t_followed = 0.0  # control time of the last followed command
 
     # -- configuration and e-stop ------------------------------------------------------------
 
@@ -397,19 +407,29 @@ class DriveController:
             # the watchdog brakes and holds from where the drives are, until both the
             # e-stop and cueing's own braking are over
             return None
-        if self.played_until is not None and \
-                self.played_until - self.ride_through_s - self.dt <= cmd.t_s <= self.played_until + 1e-9:
-            # late: its time is already played out of the plan; its horizon is the newer plan
-            self._take_plan(cmd)
+        if cmd.header.stream_id != self._followed_stream or cmd.t_s > self.t_s + 1e-9:
+            self._late_since = None
+        elif self._late_since is None:
+            self._late_since = now
+        if self._late_since is not None and now - self._late_since <= LATE_ACCEPT_S:
+            # late: the drives are past its time already (played out of the plan, or held):
+            # following it would step time back. Its horizon is the plan if it reaches
+            # further, and the ride waits for the next command, the stream being alive
+            if self.played_until is not None:
+                nodes = cmd.horizon_nodes() if self.ride_through_s > 0 else None
+                if nodes is not None and nodes[-1, 0] > self.plan[self.plan_n - 1, 0] + 1e-9:
+                    self._take_plan(cmd)
+                self._next_ride = max(self._next_ride, now + LATE_PERIODS * self.dt)
             self.counters["late_commands"] += 1
             return None
+        self._followed_stream, self._late_since = cmd.header.stream_id, None
         self._take_plan(cmd)
         if self.played_until is not None:
             self._ride_over(now, "commands back")
         self._ease_into_limits()
         lim_g = self._gantry(cmd.p, cmd.v, cmd.a)
         lim_s = self._sphere(np.asarray(cmd.Omega, float), np.asarray(cmd.Omega_dot, float))
-        self.t_s = cmd.t_s
+        self.t_s = self._t_followed = cmd.t_s
         if self.holding and self.hold_event:
             self.events.append(f"commands back after braking and holding for "
                                f"{(now - (self.hold_since or now)) * 1e3:.0f} ms")
@@ -471,8 +491,12 @@ class DriveController:
         self.played_until, self.ride_since, self.ride_ticks = None, None, 0
 
     def _ride(self, now: float, wall_ns: int) -> ActuatorCommand | None:
-        """One tick played out of the plan, within the limits; None when the plan is over."""
-        t = self.t_s + self.dt
+        """One tick played out of the plan, within the limits; None when the plan is over
+        (or this period is played already)."""
+        t = self._grid_t(now)
+        if t <= self.t_s + 1e-12:
+            self._next_ride = now + self.dt
+            return None
         sp = self._plan_at(t)
         if sp is None:
             return None
@@ -485,10 +509,18 @@ class DriveController:
         self.t_s = self.played_until = t
         self.ride_ticks += 1
         self.counters["ride_through_ticks"] += 1
-        self._next_ride = max(self._next_ride + self.dt, now - 0.05)
+        self._next_ride = max(self._next_ride + self.dt, now)  # late: one tick, never a burst
         flags, src_seq, src_stamp = self._plan_meta
         flags |= F_RIDE_THROUGH | (F_WHEEL_LIMITED if lim_s else 0) | (F_LIMITED if lim_g else 0)
         return self._actuator(flags, src_seq, src_stamp, wall_ns)
+
+    def _grid_t(self, now: float) -> float:
+        """The control time of now on the grid of the last followed command: the drives'
+        own clock while they ride through or hold (played ticks keep to wall time, so the
+        stream, when it comes back, is met where it is)."""
+        if self.last_cmd is None:
+            return self.t_s + self.dt
+        return self._t_followed + math.floor((now - self.last_cmd) / self.dt + 1e-9) * self.dt
 
     # -- the watchdog --------------------------------------------------------------------------
 
@@ -498,7 +530,7 @@ class DriveController:
         if self.estop or self.last_cmd is None or self.holding:
             return True
         quiet = now - self.last_cmd
-        if self.ride_through_s > 0 and self.plan_n > 1:
+        if self.ride_through_s > 0 and (self.plan_n > 1 or self.played_until is not None):
             return quiet > self.ride_through_s or (self.played_until is not None and
                                                    self.t_s + self.dt > self.plan[self.plan_n - 1, 0] + 1e-9)
         return quiet > self.cfg.stages.command_timeout_ms * 1e-3
@@ -524,7 +556,7 @@ class DriveController:
                 return None
         if now < self._next_hold:
             return None
-        self._next_hold = max(self._next_hold + self.dt, now - 0.05)
+        self._next_hold = max(self._next_hold + self.dt, now)  # late: one tick, never a burst
         if self.played_until is not None:
             self._ride_over(now, "then held")
         self.plan_n = 0
@@ -542,7 +574,7 @@ class DriveController:
         self._sphere(np.zeros(3), np.zeros(3))
         for x in (self.s.v, self.s.a, self.s.Omega, self.s.Omega_dot):
             x[np.abs(x) < 1e-12] = 0.0
-        self.t_s += self.dt
+        self.t_s = max(self.t_s + self.dt, self._grid_t(now))
         return self._actuator(F_HELD | (F_ESTOP if self.estop else 0), 0, 0, wall_ns)
 
     # -- what the drives hold --------------------------------------------------------------------
