@@ -16,6 +16,16 @@ from .washout import C_P
 MODES = ("classical", "unlimited", "attitude")
 
 
+def ratios(summary: dict[str, float], classical: dict[str, float]) -> dict[str, float]:
+    """Each summary figure over classical's on the same flight (below 1: better); a figure
+    that is 0 in classical gives 1 if it is 0 here too, else infinity."""
+    out = {}
+    for k, v in summary.items():
+        c = classical[k]
+        out[k] = float(v / c) if c > 0 else (1.0 if v == 0 else float("inf"))
+    return out
+
+
 def run_evaluation(cfg: PlatformConfig, rec: VehicleRecording, out_dir: Path) -> Path:
     results: dict[str, dict] = {}
     outputs: dict[str, np.ndarray] = {}
@@ -23,6 +33,8 @@ def run_evaluation(cfg: PlatformConfig, rec: VehicleRecording, out_dir: Path) ->
         c = cfg.model_copy(update={"cueing": cfg.cueing.model_copy(update={"mode": mode})})
         outputs[mode] = replay(c, rec)
         results[mode] = evaluate(c, rec, outputs[mode])
+    for mode in MODES:
+        results[mode]["ratio_to_classical"] = ratios(results[mode]["summary"], results["classical"]["summary"])
     out_dir.mkdir(parents=True, exist_ok=True)
     metrics = out_dir / "metrics.json"
     atomic_write_text(metrics, [dumps(results, indent=2)])

@@ -94,8 +94,52 @@ def axis_metrics(veh: np.ndarray, cock: np.ndarray, threshold: float, dt: float)
         "rmse": float(np.sqrt(np.mean(err**2))),
         "correlation": corr,
         "false_cue_fraction": float(np.mean(false)),
+        "false_cue_s": false_cue_time(veh, cock, threshold, dt),
         "delay_s": _delay(veh, cock, dt),
     }
+
+
+def false_cue_mask(veh: np.ndarray, cock: np.ndarray, threshold: float) -> np.ndarray:
+    """Where the cockpit gives a false cue: its perceived signal is above threshold where the
+    vehicle's is not, or both are above it with opposite signs."""
+    c_on = np.abs(cock) > threshold
+    v_on = np.abs(veh) > threshold
+    return c_on & (~v_on | (np.sign(veh) != np.sign(cock)))
+
+
+def false_cue_time(veh: np.ndarray, cock: np.ndarray, threshold: float, dt: float) -> float:
+    """Time [s] with a false cue (:func:`false_cue_mask`), samples dt [s] apart."""
+    return float(np.count_nonzero(false_cue_mask(veh, cock, threshold)) * dt)
+
+
+#: The axes the false-cue total of :func:`summary` counts: x and y force, the three rates
+FALSE_CUE_AXES = ("f_x", "f_y", "w_roll", "w_pitch", "w_yaw")
+
+
+def summary(pv: Signals, pc: Signals, cfg: PerceptionConfig, dt: float) -> dict[str, float]:
+    """Whole-flight figures of perceived vehicle (pv) against perceived cockpit (pc) motion.
+
+    * angular_rmse_rad_s = sqrt(mean_k |w_hat_C - w_hat_B|^2) over the three axes;
+    * direction_rmse_deg = sqrt(mean_k angle(f_hat_C, f_hat_B)^2), the angle between the
+      perceived specific force vectors (where "down" seems to be);
+    * false_cue_s: the sum over x and y force and the three rates of the time with a false
+      cue (thresholds ``perception.otolith.threshold_m_s2``, ``canal.threshold_deg_s``).
+    """
+    dw = pc.w - pv.w
+    cosang = np.einsum("ki,ki->k", pv.f, pc.f) / np.maximum(
+        np.linalg.norm(pv.f, axis=1) * np.linalg.norm(pc.f, axis=1), 1e-12)
+    ang = np.arccos(np.clip(cosang, -1.0, 1.0))
+    th_f = cfg.otolith.threshold_m_s2
+    th_w = np.radians(cfg.canal.threshold_deg_s)
+    per = {f"f_{AXES[i]}": false_cue_time(pv.f[:, i], pc.f[:, i], th_f, dt) for i in range(2)}
+    per |= {f"w_{ROT_AXES[i]}": false_cue_time(pv.w[:, i], pc.w[:, i], th_w, dt) for i in range(3)}
+    out = {
+        "angular_rmse_rad_s": float(np.sqrt(np.mean(np.einsum("ki,ki->k", dw, dw)))),
+        "direction_rmse_deg": float(np.degrees(np.sqrt(np.mean(ang**2)))),
+        "false_cue_s": float(sum(per.values())),
+    }
+    out |= {f"false_cue_{k}_s": v for k, v in per.items()}
+    return out
 
 
 def evaluate(cfg: PlatformConfig, rec: VehicleRecording, out: np.ndarray) -> dict:
@@ -118,5 +162,6 @@ def evaluate(cfg: PlatformConfig, rec: VehicleRecording, out: np.ndarray) -> dic
         "specific_force": {ax: axis_metrics(pv.f[:, i], pc.f[:, i], th_f, dt) for i, ax in enumerate(AXES)},
         "angular_velocity": {ax: axis_metrics(pv.w[:, i], pc.w[:, i], th_w, dt) for i, ax in enumerate(ROT_AXES)},
         "workspace": ws,
+        "summary": summary(pv, pc, cfg.perception, dt),
         "duration_s": float(t[-1] - t[0]),
     }

@@ -112,7 +112,7 @@ def test_evaluate_writes_metrics_and_plots_for_all_modes(tmp_path: Path):
     for mode in m.values():
         assert set(mode["specific_force"]) == {"x", "y", "z"}
         assert set(mode["angular_velocity"]) == {"roll", "pitch", "yaw"}
-        assert set(mode["specific_force"]["x"]) == {"rmse", "correlation", "false_cue_fraction", "delay_s"}
+        assert set(mode["specific_force"]["x"]) == {"rmse", "correlation", "false_cue_fraction", "false_cue_s", "delay_s"}
         for ax in mode["workspace"].values():
             assert 0 <= ax["peak_position_fraction"] <= 1
     # the attitude mode (the sphere follows the vehicle 1:1) reproduces the yaw rate the pilot
