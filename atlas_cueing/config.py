@@ -136,6 +136,10 @@ class TiltCoordination(_Model):
     convergence_1_s: float = Field(default=2.0, gt=0)
     #: Largest tilt of the classical (small-angle) mode [deg].
     classical_max_deg: float = Field(default=30.0, gt=0, lt=90)
+    #: Unlimited mode: gain with which the gantry cancels the gravity the cockpit's attitude
+    #: tilts into it away from the tilt target, G0 R_WC (t_C - d_C) (1: cancelled fully,
+    #: within the workspace); the rest of the translational demand keeps the channel gain.
+    compensation_gain: float = Field(default=1.0, ge=0, le=2.0)
 
 
 class RotationalWashout(_Model):

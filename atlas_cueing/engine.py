@@ -93,8 +93,8 @@ class CueingEngine:
     live retune) the one before it (``washout.retune``).
     """
 
-    def __init__(self, cfg: PlatformConfig) -> None:
-        p = self.prepare(cfg)
+    def __init__(self, cfg: PlatformConfig, prepared: PreparedConfig | None = None) -> None:
+        p = self.prepare(cfg) if prepared is None else prepared
         self.cfg = cfg
         self.design: WashoutDesign = p.design
         self.G = p.G
@@ -244,14 +244,16 @@ def control_ticks(t_first: float, t_last: float, dt: float) -> int:
 CHUNK_TICKS = 1 << 16
 
 
-def replay_chunks(cfg: PlatformConfig, rec: VehicleRecording, chunk: int = CHUNK_TICKS) -> Iterator[np.ndarray]:
+def replay_chunks(cfg: PlatformConfig, rec: VehicleRecording, chunk: int = CHUNK_TICKS,
+                  prepared: PreparedConfig | None = None) -> Iterator[np.ndarray]:
     """Batch: a whole recording to motion commands at the control rate, in chunks.
 
     Yields arrays (<= chunk, 1 + 19 + n): t [s], then the command row of
     :meth:`CueingEngine.tick`. The array is reused: copy it to keep it. Memory stays
-    bounded however long the recording.
+    bounded however long the recording. ``prepared``: ``CueingEngine.prepare(cfg)``, made
+    once for many recordings (the filter design takes 150-450 ms).
     """
-    eng = CueingEngine(cfg)
+    eng = CueingEngine(cfg, prepared)
     q, r = noise_vectors(cfg.conditioning)
     z = np.ascontiguousarray(np.column_stack([rec.f_B, rec.w_B]))
     segs = condition_all(np.ascontiguousarray(rec.t, dtype=float), z, np.ascontiguousarray(rec.q_NB), q, r,
@@ -266,9 +268,9 @@ def replay_chunks(cfg: PlatformConfig, rec: VehicleRecording, chunk: int = CHUNK
         yield view
 
 
-def replay(cfg: PlatformConfig, rec: VehicleRecording) -> np.ndarray:
+def replay(cfg: PlatformConfig, rec: VehicleRecording, prepared: PreparedConfig | None = None) -> np.ndarray:
     """Batch replay of a whole recording into one array (see :func:`replay_chunks`)."""
-    return np.concatenate([c.copy() for c in replay_chunks(cfg, rec)])
+    return np.concatenate([c.copy() for c in replay_chunks(cfg, rec, prepared=prepared)])
 
 
 def stream(cfg: PlatformConfig, rec: VehicleRecording, pushed_by_tick: np.ndarray | None = None,

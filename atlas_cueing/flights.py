@@ -86,7 +86,7 @@ def fly(aircraft: str, duration_s: float | None = None, sim_hz: float = 120.0,
         veh = JSBSimVehicle(SourceConfig(kind="jsbsim", aircraft=aircraft, sim_hz=sim_hz), Path(tmp))
         pilot = _Pilot(veh.pilot.throttle_trim, script)
         veh.pilot = pilot  # type: ignore[assignment]
-        n = int(round(total * sim_hz))
+        n = round(total * sim_hz)
         t, f, w, q = np.empty(n), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 4))
         for k in range(n):
             veh.fdm["fcs/rudder-cmd-norm"] = pilot.rudder

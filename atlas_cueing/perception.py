@@ -14,6 +14,7 @@ and the angular velocity w_C = R_CW Omega, from the motion command.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -55,16 +56,26 @@ def cockpit_signals(out: np.ndarray) -> Signals:
     return Signals(t=out[:, 0], f=f, w=w)
 
 
+@functools.lru_cache(maxsize=64)
+def _otolith(K: float, tL: float, tS: float, tA: float, dt: float) -> flt.DiscreteFilter:
+    return flt.discretise(flt.otolith(K, tL, tS, tA), dt, "tustin", None)
+
+
+@functools.lru_cache(maxsize=64)
+def _canal(tL: float, tS: float, tA: float, dt: float) -> flt.DiscreteFilter:
+    return flt.discretise(flt.canal(tL, tS, tA), dt, "tustin", None)
+
+
 def perceived(sig: Signals, cfg: PerceptionConfig, dt: float) -> Signals:
     """Run the otolith and canal models over a whole signal (scipy lfilter), starting in
     steady state on the first sample."""
     oto = cfg.otolith
     f_hat = np.empty_like(sig.f)
     w_hat = np.empty_like(sig.w)
+    fo = _otolith(oto.K, oto.tL_s, oto.tS_s, oto.tA_s, dt)
     for i in range(3):
-        fo = flt.discretise(flt.otolith(oto.K, oto.tL_s, oto.tS_s, oto.tA_s), dt, "tustin", None)
         f_hat[:, i] = fo.filter(sig.f[:, i], u0=sig.f[0, i])
-        fc = flt.discretise(flt.canal(cfg.canal.tL_s[i], cfg.canal.tS_s, cfg.canal.tA_s), dt, "tustin", None)
+        fc = _canal(cfg.canal.tL_s[i], cfg.canal.tS_s, cfg.canal.tA_s, dt)
         w_hat[:, i] = fc.filter(sig.w[:, i], u0=sig.w[0, i])
     return Signals(t=sig.t, f=f_hat, w=w_hat)
 
@@ -157,6 +168,8 @@ def evaluate(cfg: PlatformConfig, rec: VehicleRecording, out: np.ndarray) -> dic
             "peak_position_fraction": float(np.max(np.abs(out[:, 1 + C_P + i])) / lim.position_m[i]),
             "peak_velocity_fraction": float(np.max(np.abs(out[:, 1 + C_V + i])) / lim.velocity_m_s[i]),
             "peak_acceleration_fraction": float(np.max(np.abs(out[:, 1 + C_A + i])) / lim.acceleration_m_s2[i]),
+            # time [s] within 5 % of the stroke's end (where the braking curve holds it)
+            "at_stroke_end_s": float(np.count_nonzero(np.abs(out[:, 1 + C_P + i]) > 0.95 * lim.position_m[i]) * dt),
         }
     return {
         "specific_force": {ax: axis_metrics(pv.f[:, i], pc.f[:, i], th_f, dt) for i, ax in enumerate(AXES)},

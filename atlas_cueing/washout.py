@@ -59,12 +59,13 @@ PARAMS = Layout("washout parameters", [
     Field("tilt_k", unit="1/s"), Field("tilt_max", unit="rad"), Field("kp", unit="1/s^2"), Field("kv", unit="1/s"),
     Field("pos", 3, "m"), Field("vel", 3, "m/s"), Field("acc", 3, "m/s^2"), Field("jerk", 3, "m/s^3"),
     Field("tgain", 3), Field("rgain", 3),
+    Field("comp_k", 3, doc="unlimited mode: c / K_t - 1 per axis, the tilt error's extra input gain"),
     Field("dc", N_FILTERS, doc="DC gain of each filter slot, for steady-state starts"),
 ])
 P_DT, P_MODE, P_TILT_GAIN, P_TILT_RATE, P_TILT_K, P_TILT_MAX, P_KP, P_KV = PARAMS.offsets(
     "dt", "mode", "tilt_gain", "tilt_rate", "tilt_k", "tilt_max", "kp", "kv")
 P_POS, P_VEL, P_ACC, P_JERK, P_TGAIN, P_RGAIN = PARAMS.offsets("pos", "vel", "acc", "jerk", "tgain", "rgain")
-P_DC = PARAMS.offset("dc")
+P_DC, P_COMP_K = PARAMS.offsets("dc", "comp_k")
 N_PARAMS = PARAMS.size
 
 #: State vector; ``_initialise`` zeroes ``st[S_P:S_OM + 3]``, so p, v, a, om stay contiguous
@@ -158,6 +159,12 @@ def design(cfg: PlatformConfig) -> WashoutDesign:
     prm[P_TGAIN:P_TGAIN + 3] = tr.gain
     prm[P_RGAIN:P_RGAIN + 3] = ro.gain
     prm[P_DC:P_DC + N_FILTERS] = dc
+    # The translational filters carry the gain K_t in their numerators; the tilt error enters
+    # their input scaled by c / K_t - 1 so that it leaves them with the gain c (see
+    # ``_translational_input``). A zero channel gain cannot carry it.
+    for i in range(3):
+        k_t = tr.gain[i]
+        prm[P_COMP_K + i] = ti.compensation_gain / k_t - 1.0 if abs(k_t) > 1e-6 else 0.0
     return WashoutDesign(dt=dt, filters=fs, fb=fb, fa=fa, prm=prm)
 
 
@@ -177,6 +184,29 @@ def _tilt_target(f0: float, f1: float, f2: float, k: float) -> tuple[float, floa
     if tn < 1e-9:
         return UP_C
     return (t0 / tn, t1 / tn, t2 / tn)
+
+
+@compiled
+def _translational_input(q, f, tgt, k0: float, k1: float, k2: float) -> tuple[float, float, float]:
+    """Input of the translational channel in W (before the filters' gain K_t) [m/s^2].
+
+    The gantry acceleration that makes the cockpit's specific force equal the vehicle's is
+        a_W = R_WC f_B + g_W = R_WC (f_B - G0 t_C) + e_W,   e_W = G0 R_WC t_C + g_W,
+    where t_C is the unit direction of the sustained specific force onto which the tilt
+    coordination carries "up", and e_W = G0 R_WC (t_C - d_C) the gravity that the cockpit's
+    attitude tilts into it away from that target (the rotational channel's onsets, the
+    tilt's own lag). The filters scale their input by K_t; e_W enters scaled by
+    k = c / K_t - 1 as well, so it leaves them with the compensation gain c:
+        K_t HP[a_W + (c / K_t - 1) e_W] = HP[K_t (a_W - e_W) + c e_W].
+    """
+    fW = qrotate(q, f)
+    u0, u1, u2 = fW[0], fW[1], fW[2] + G0
+    if k0 != 0.0 or k1 != 0.0 or k2 != 0.0:
+        tW = qrotate(q, tgt)
+        u0 += k0 * G0 * tW[0]
+        u1 += k1 * G0 * tW[1]
+        u2 += k2 * G0 * (tW[2] + 1.0)
+    return u0, u1, u2
 
 
 @compiled
@@ -223,6 +253,20 @@ def _steady(fb: np.ndarray, fa: np.ndarray, fz: np.ndarray, prm: np.ndarray, i: 
 
 
 @compiled
+def _steady_translational(f, q, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np.ndarray,
+                          prm: np.ndarray, mode: int) -> None:
+    """The translational filters in steady state on their input at attitude q."""
+    if mode == UNLIMITED:
+        tgt = _tilt_target(f[0], f[1], f[2], prm[P_TILT_GAIN])
+        uW = _translational_input(q, f, tgt, prm[P_COMP_K], prm[P_COMP_K + 1], prm[P_COMP_K + 2])
+    else:
+        uW = _translational_input(q, f, UP_C, 0.0, 0.0, 0.0)
+    for i in range(3):
+        for slot in (F_POS, F_VEL, F_ACC):
+            _steady(fb, fa, fz, prm, slot + i, uW[i])
+
+
+@compiled
 def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np.ndarray,
                 prm: np.ndarray) -> None:
     """Start in steady state on the first input: no start-up transient, gantry at home.
@@ -257,11 +301,7 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
             qo = qnormalize(qmul(q, (qv[0], -qv[1], -qv[2], -qv[3])))
             for i in range(4):
                 st[S_QOFF + i] = qo[i]
-        fW = qrotate(q, f)
-        for i in range(3):
-            u = fW[i] + (G0 if i == 2 else 0.0)
-            for slot in (F_POS, F_VEL, F_ACC):
-                _steady(fb, fa, fz, prm, slot + i, u)
+        _steady_translational(f, q, st, fb, fa, fz, prm, mode)
         st[S_INIT] = INIT_RUNNING
         st[S_BLEND] = 1.0
         return
@@ -287,11 +327,7 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
         q = (qv[0], qv[1], qv[2], qv[3])
     for i in range(4):
         st[S_Q + i] = q[i]
-    fW = qrotate(q, f)
-    for i in range(3):
-        u = fW[i] + (G0 if i == 2 else 0.0)
-        for slot in (F_POS, F_VEL, F_ACC):
-            _steady(fb, fa, fz, prm, slot + i, u)
+    _steady_translational(f, q, st, fb, fa, fz, prm, mode)
     st[S_P:S_OM + 3] = 0.0
     st[S_INIT] = INIT_RUNNING
     st[S_BLEND] = 1.0
@@ -354,6 +390,7 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
     dt = prm[P_DT]
     mode = int(prm[P_MODE])
     q = (st[S_Q], st[S_Q + 1], st[S_Q + 2], st[S_Q + 3])
+    tgt = UP_C
     sb = st[S_BLEND]
     wb = 1.0 - sb * sb * (3.0 - 2.0 * sb) if sb < 1.0 else 0.0  # the old design's weight
 
@@ -406,10 +443,14 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
         st[S_Q + i] = q_new[i]
         out[C_Q + i] = q_new[i]
 
-    # Translational channel: K_t high-pass (q_WC f_B q_WC^* + g_W) -> workspace
-    fW = qrotate(q_new, f)
+    # Translational channel: K_t high-pass (q_WC f_B q_WC^* + g_W), the tilt error at gain
+    # c in the unlimited mode (``_translational_input``) -> workspace
+    if mode == UNLIMITED:
+        uW = _translational_input(q_new, f, tgt, prm[P_COMP_K], prm[P_COMP_K + 1], prm[P_COMP_K + 2])
+    else:
+        uW = _translational_input(q_new, f, UP_C, 0.0, 0.0, 0.0)
     for i in range(3):
-        u = fW[i] + (G0 if i == 2 else 0.0)
+        u = uW[i]
         p_d = _step(fb, fa, fz, st, wb, F_POS + i, u)
         v_d = _step(fb, fa, fz, st, wb, F_VEL + i, u)
         a_d = _step(fb, fa, fz, st, wb, F_ACC + i, u)

@@ -112,7 +112,12 @@ def test_evaluate_writes_metrics_and_plots_for_all_modes(tmp_path: Path):
     for mode in m.values():
         assert set(mode["specific_force"]) == {"x", "y", "z"}
         assert set(mode["angular_velocity"]) == {"roll", "pitch", "yaw"}
-        assert set(mode["specific_force"]["x"]) == {"rmse", "correlation", "false_cue_fraction", "false_cue_s", "delay_s"}
+        assert set(mode["specific_force"]["x"]) == {"rmse", "correlation", "false_cue_fraction", "false_cue_s",
+                                                    "delay_s"}
+        # false-cue time per axis and the whole-flight figures against classical
+        assert set(mode["summary"]) >= {"angular_rmse_rad_s", "direction_rmse_deg", "false_cue_s",
+                                        "false_cue_f_y_s", "false_cue_w_roll_s"}
+        assert set(mode["ratio_to_classical"]) == set(mode["summary"])
         for ax in mode["workspace"].values():
             assert 0 <= ax["peak_position_fraction"] <= 1
     # the attitude mode (the sphere follows the vehicle 1:1) reproduces the yaw rate the pilot
@@ -121,6 +126,7 @@ def test_evaluate_writes_metrics_and_plots_for_all_modes(tmp_path: Path):
     yaw_rmse = {k: v["angular_velocity"]["yaw"]["rmse"] for k, v in m.items()}
     assert yaw_rmse["attitude"] < 0.5 * yaw_rmse["classical"], yaw_rmse
     assert yaw_rmse["unlimited"] < yaw_rmse["classical"], yaw_rmse
+    assert all(v == 1.0 for v in m["classical"]["ratio_to_classical"].values())
     for mode in ("classical", "unlimited", "attitude"):
         assert (tmp_path / "ev" / f"{mode}.png").read_bytes()[:4] == b"\x89PNG"
 

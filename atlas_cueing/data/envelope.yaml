@@ -61,6 +61,7 @@ ranges:
   cueing.tilt.rate_limit_deg_s:           {min: 0.1,   max: 30.0}
   cueing.tilt.convergence_1_s:            {min: 0.05,  max: 50.0}
   cueing.tilt.classical_max_deg:          {min: 1.0,   max: 60.0}
+  cueing.tilt.compensation_gain:          {min: 0.0,   max: 1.5}
   cueing.rotational.gain:                 {min: -2.0,  max: 2.0}
   cueing.rotational.hp_wn_rad_s:          {min: 0.05,  max: 20.0}
   cueing.rotational.hp_zeta:              {min: 0.1,   max: 5.0}
