@@ -1,4 +1,4 @@
-"""CLI commands of the cueing core: replay, evaluate, maneuver, bench."""
+"""CLI commands of the cueing core: replay, evaluate, maneuver, tune, fly, bench."""
 
 from __future__ import annotations
 
@@ -61,6 +61,71 @@ def cmd_maneuver(args: argparse.Namespace) -> int:
     return 0
 
 
+def _recording(name: str):
+    """A vehicle CSV, or a manoeuvre by name (``maneuvers.MANEUVERS``)."""
+    from .maneuvers import MANEUVERS, maneuver
+    from .vehicle_io import read_vehicle_csv
+
+    if name in MANEUVERS and not Path(name).exists():
+        return maneuver(name)
+    try:
+        return read_vehicle_csv(name)
+    except InputError as err:
+        raise _usage(err) from None
+
+
+def cmd_tune(args: argparse.Namespace) -> int:
+    import sys
+
+    from .atomic import atomic_write_text
+    from .config_store import to_yaml
+    from .envelope import resolve_envelope
+    from .tune import plot_report, report, tune
+
+    cfg = load_cli_config(args.config)
+    env = resolve_envelope(args.envelope, None)
+    train = {n: _recording(n) for n in args.recordings}
+    held = {n: _recording(n) for n in args.holdout}
+
+    def progress(k: int, best: float) -> None:
+        if k % 10 == 0:
+            print(f"  {k} evaluations, best cost {best:.4f}", file=sys.stderr, flush=True)
+
+    res = tune(cfg, list(train.values()), env, mode=args.mode, max_evaluations=args.budget, progress=progress)
+    atomic_write_text(Path(args.out), [to_yaml(res.config)])
+    out_dir = Path(args.report) if args.report else Path(args.out).with_suffix("")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    before = cfg.model_copy(update={"cueing": cfg.cueing.model_copy(update={"mode": args.mode})})
+    rep = report(before, res.config, train | held, set(train))
+    result = {"cost_before": res.cost_before, "cost_after": res.cost_after, "evaluations": res.evaluations,
+              "seconds": res.seconds, "recordings": rep}
+    atomic_write_text(out_dir / "tune.json", [dumps(result, indent=2)])
+    plot_report(rep, out_dir / "tune.png")
+    for name, r in rep.items():
+        b, a = r["before_ratio"], r["after_ratio"]
+        tag = "held out" if r["held_out"] else "tuned on"
+        print(f"{name} ({tag}): x classical  angular {b['angular_rmse_rad_s']:.2f} -> {a['angular_rmse_rad_s']:.2f}, "
+              f"direction {b['direction_rmse_deg']:.2f} -> {a['direction_rmse_deg']:.2f}, "
+              f"false cues {b['false_cue_s']:.2f} -> {a['false_cue_s']:.2f}")
+    print(f"cost {res.cost_before:.4f} -> {res.cost_after:.4f} in {res.evaluations} evaluations "
+          f"({res.seconds:.0f} s); wrote {args.out} and {out_dir}/tune.json, tune.png")
+    return 0
+
+
+def cmd_fly(args: argparse.Namespace) -> int:
+    from .flights import fly
+    from .maneuvers import euler_columns
+    from .vehicle_io import write_vehicle_csv
+
+    try:
+        rec = fly(args.aircraft, duration_s=args.duration)
+    except (ValueError, RuntimeError) as err:
+        raise _usage(err) from None
+    write_vehicle_csv(args.out, rec, euler_columns(rec))
+    print(f"wrote {len(rec)} samples of {args.aircraft} flying the judging script to {args.out}")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from .bench import run_bench
 
@@ -105,6 +170,23 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     m.add_argument("--rate", type=float, default=120.0, help="sample rate [Hz] (default 120, like JSBSim)")
     m.add_argument("--duration", type=float, default=None, help="length [s] (default: the manoeuvre's own)")
     m.set_defaults(func=cmd_maneuver)
+
+    t = sub.add_parser("tune", help="optimise the washout for perceived error and false cues (scipy)")
+    t.add_argument("recordings", nargs="+", help="vehicle CSVs or manoeuvre names to tune on")
+    t.add_argument("--holdout", nargs="*", default=[], help="recordings judged only, never tuned on")
+    t.add_argument("--config", help="starting platform YAML (default: the embedded default)")
+    t.add_argument("--envelope", help="machine envelope YAML (default: the embedded one)")
+    t.add_argument("--mode", choices=["unlimited", "classical"], default="unlimited")
+    t.add_argument("--budget", type=int, default=200, help="most cost evaluations (default 200)")
+    t.add_argument("--out", required=True, help="tuned config YAML to write")
+    t.add_argument("--report", help="report directory (default: next to --out)")
+    t.set_defaults(func=cmd_tune)
+
+    fl = sub.add_parser("fly", help="JSBSim: fly the judging script (turns, climb, reversal, yaw) to a CSV")
+    fl.add_argument("aircraft", help="JSBSim aircraft (c172x, c310, pa28, ...)")
+    fl.add_argument("--out", required=True)
+    fl.add_argument("--duration", type=float, default=None, help="length [s] (default: the script's, 120 s)")
+    fl.set_defaults(func=cmd_fly)
 
     b = sub.add_parser("bench", help="timing figures: tick, batch replay (and the pipeline, when present)")
     b.add_argument("--config")
