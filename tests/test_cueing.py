@@ -150,8 +150,11 @@ def test_unlimited_aileron_roll_does_not_hang_the_pilot_upside_down():
     ck = cockpit_signals(out)
     assert ck.f[:, 2].max() < 0.0  # never a sustained hang in the straps
     assert tilt_deg(out).max() < 90.0
-    # the roll onset is still cued: a clear roll rate early in the manoeuvre
-    assert np.abs(col(out, C_OM)[:, 0]).max() > 0.5
+    # the roll onset is still cued: a roll rate above the canal threshold early in the
+    # manoeuvre (a smooth onset of this 1 g roll, 0 to 2.5 rad/s in 2.5 s, through the
+    # default's short onset high-pass: about p_dot / b, b ~ 17 rad/s, docs/cueing.md)
+    th = math.radians(default_config().perception.canal.threshold_deg_s)
+    assert np.abs(col(out, C_OM)[:, 0]).max() > 1.5 * th
 
 
 def test_attitude_mode_follows_the_vehicle_one_to_one():
@@ -239,8 +242,9 @@ def test_a_bad_rate_limit_would_show():
     """The tilt-rate limit is a rate: halving it halves the tilt reached after 2 s."""
     o3 = replay(cfg_for("unlimited"), maneuver("surge_step"))
     c = cfg_for("unlimited")
+    half = 0.5 * c.cueing.tilt.rate_limit_deg_s
     c = c.model_copy(update={"cueing": c.cueing.model_copy(update={
-        "tilt": c.cueing.tilt.model_copy(update={"rate_limit_deg_s": 1.5})})})
+        "tilt": c.cueing.tilt.model_copy(update={"rate_limit_deg_s": half})})})
     o15 = replay(c, maneuver("surge_step"))
     # 2 s after the step, beyond the high-passed onset: tilt ~ rate * time
     assert tilt_deg(o3)[int(5.0 / DT)] == pytest.approx(2 * tilt_deg(o15)[int(5.0 / DT)], rel=0.1)

@@ -21,20 +21,25 @@ gantry:
 
 cueing:
   mode: unlimited
+  # From `atlas-cueing tune` (docs/cueing.md, "Fidelity"): a gentle gantry, roll and
+  # pitch onsets at the vehicle's rate for ~60 ms returned below the canal threshold,
+  # tilt at the canal threshold (2 deg/s).
   translational:
-    gain: [0.6, 0.6, 0.5]
-    hp_wn_rad_s: [0.8, 1.0, 1.0]
+    gain: [0.2, 0.2, 0.16]
+    hp_wn_rad_s: [2.0, 0.42, 3.0]
     hp_zeta: [1.0, 1.0, 1.0]
     hp_break_rad_s: [0.2, 0.2, 0.2]
   tilt:
     gain: 1.0
-    lp_wn_rad_s: 2.0
+    lp_wn_rad_s: 8.0
     lp_zeta: 1.0
-    rate_limit_deg_s: 3.0
+    rate_limit_deg_s: 2.0
+    convergence_1_s: 1.0
+    compensation_gain: 0.2
   rotational:
     gain: [1.0, 1.0, 1.0]
-    hp_wn_rad_s: [1.0, 0.8, 1.0]
-    hp_zeta: [1.0, 1.0, 1.0]
+    hp_wn_rad_s: [3.0, 3.0, 1.0]
+    hp_zeta: [3.0, 3.0, 1.0]
 
 rates:
   control_hz: 1000

@@ -1,0 +1,42 @@
+"""The perception-based tuner searches inside the machine envelope and never makes it worse."""
+
+from __future__ import annotations
+
+from atlas_cueing.config import default_config
+from atlas_cueing.envelope import default_envelope, envelope_problems, parse_envelope
+from atlas_cueing.maneuvers import maneuver
+from atlas_cueing.tune import TUNED, params_of, search_box, tune, with_params
+
+
+def _narrow_envelope():
+    data = default_envelope().model_dump(mode="json")
+    data["ranges"]["cueing.tilt.compensation_gain"] = {"min": 0.0, "max": 0.3}
+    data["ranges"]["cueing.rotational.hp_zeta"] = {"min": 0.1, "max": 1.2}
+    return parse_envelope(data)
+
+
+def test_search_box_lies_inside_the_envelope_and_round_trips():
+    env = _narrow_envelope()
+    box = search_box(env)
+    for (field, _, _, _, _), (lo, hi) in zip(TUNED, box, strict=True):
+        r = env.ranges[field]
+        assert r.min <= lo <= hi <= r.max, field
+    cfg = default_config()
+    x = params_of(cfg, search_box(default_envelope()))
+    back = with_params(cfg, x, search_box(default_envelope()))
+    assert back.cueing.translational.gain == cfg.cueing.translational.gain
+    # the corners of the box are configs the envelope accepts
+    for corner in (0.0, 1.0):
+        c = with_params(cfg, [corner] * len(TUNED), box)
+        assert envelope_problems(c, env) == []
+
+
+def test_a_short_tuning_run_keeps_the_envelope_and_does_not_get_worse():
+    env = _narrow_envelope()
+    rec = maneuver("coordinated_turn", rate_hz=60.0, duration_s=14.0)
+    res = tune(default_config(), [rec], env, max_evaluations=8, tune_hz=100.0)
+    assert res.cost_after <= res.cost_before
+    assert envelope_problems(res.config, env) == []
+    assert res.config.cueing.tilt.compensation_gain <= 0.3
+    assert max(res.config.cueing.rotational.hp_zeta) <= 1.2
+    assert res.config.cueing.mode == "unlimited"
