@@ -80,7 +80,8 @@ def test_patch_is_validated_persisted_published(api):
     assert r.status_code == 200, r.text
     assert r.json()["revision"] == 2 and r.headers["etag"] == '"2"' and r.json()["live"] == ["cueing"]
     assert load_config(api.path).cueing.tilt.gain == 0.5  # persisted to the file it came from
-    assert load_config(api.path).cueing.tilt.lp_wn_rad_s == 2.0  # the rest of the section kept
+    kept = load_config(DEFAULT_CONFIG_PATH).cueing.tilt.lp_wn_rad_s
+    assert load_config(api.path).cueing.tilt.lp_wn_rad_s == kept  # the rest of the section kept
     assert [h["revision"] for h in api.client.get("/api/v1/config/history").json()["history"]] == [1, 2]
     deadline = time.monotonic() + 5
     while not api.published and time.monotonic() < deadline:

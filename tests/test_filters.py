@@ -41,8 +41,12 @@ def test_every_washout_filter_matches_its_continuous_design_below_a_quarter_of_f
         # design rolls off; well inside the band the match is close.
         err = np.abs(hd - hc) / (np.abs(hc) + 1e-3)
         assert err.max() < 0.1, f"{name}: worst relative error {err.max():.3g}"
+        # Below fs/40 the floor is the round-off of the coefficients: a 3rd-order section
+        # whose poles lie within w T ~ 2e-4 of z = 1 carries ~eps / (w T)^3 ~ 1e-5 of
+        # absolute error where its response is tiny (a high-pass far below its corner).
         inner = w < 0.025 * 2 * math.pi / DT
-        assert err[inner].max() < 5e-3, f"{name}: relative error {err[inner].max():.3g} below fs/40"
+        err_in = np.abs(hd - hc) / (np.abs(hc) + 1e-2)
+        assert err_in[inner].max() < 5e-3, f"{name}: relative error {err_in[inner].max():.3g} below fs/40"
 
 
 def test_tustin_prewarp_is_exact_at_the_natural_frequency():
@@ -79,7 +83,12 @@ def test_discrete_step_response_follows_the_continuous_one(washout_filters):
         f = washout_filters[name]
         yc = np.squeeze(control.forced_response(f.continuous, T=t, U=u).outputs)
         yd = f.filter(u)
-        assert np.max(np.abs(yd - yc)) < 1e-3 * max(1.0, np.max(np.abs(yc))), name
+        # Tustin averages over the sample: its step response starts off by the initial
+        # slope times half a sample, |y'(0+)| T / 2 = T / 2 * sum of the pole magnitudes
+        # for a high-pass (y(0+) = 1), beside 1e-3 of the rest
+        poles = np.abs(np.asarray(control.poles(f.continuous)))
+        tol = 1e-3 + 0.5 * DT * poles.sum()
+        assert np.max(np.abs(yd - yc)) < tol * max(1.0, np.max(np.abs(yc))), (name, np.max(np.abs(yd - yc)), tol)
 
 
 def test_steady_state_initialisation_has_no_transient(washout_filters):
