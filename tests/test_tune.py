@@ -40,3 +40,17 @@ def test_a_short_tuning_run_keeps_the_envelope_and_does_not_get_worse():
     assert res.config.cueing.tilt.compensation_gain <= 0.3
     assert max(res.config.cueing.rotational.hp_zeta) <= 1.2
     assert res.config.cueing.mode == "unlimited"
+
+
+def test_a_judging_flight_is_recorded_from_jsbsim(tmp_path):
+    """The first seconds of the judging flight: trimmed level flight, 1 g along body z."""
+    import numpy as np
+
+    from atlas_cueing.flights import fly
+    from atlas_cueing.frames import G0
+
+    rec = fly("c172x", duration_s=4.0)
+    assert len(rec) == 480 and np.all(np.diff(rec.t) > 0)
+    np.testing.assert_allclose(np.diff(rec.t), 1 / 120.0, rtol=1e-6)
+    assert np.abs(np.linalg.norm(rec.f_B, axis=1) - G0).max() < 0.1 * G0
+    assert rec.f_B[:, 2].max() < -0.9 * G0
