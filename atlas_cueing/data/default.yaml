@@ -23,10 +23,11 @@ cueing:
   mode: unlimited
   # From `atlas-cueing tune` (docs/cueing.md, "Fidelity"): a gentle gantry, roll and
   # pitch onsets at the vehicle's rate for ~60 ms returned below the canal threshold,
-  # tilt at the canal threshold (2 deg/s).
+  # tilt at the canal threshold (2 deg/s). The x and z high-pass corners are kept at 0.8
+  # and 1.0 rad/s (the tuner's 2 and 3 rad/s follow live input's jitter to the jerk limit).
   translational:
     gain: [0.2, 0.2, 0.16]
-    hp_wn_rad_s: [2.0, 0.42, 3.0]
+    hp_wn_rad_s: [0.8, 0.42, 1.0]
     hp_zeta: [1.0, 1.0, 1.0]
     hp_break_rad_s: [0.2, 0.2, 0.2]
   tilt:
