@@ -199,7 +199,9 @@ def test_a_tighter_stroke_while_moving_is_reached_by_braking_not_a_step():
 # -- single writer, sequence, flood -------------------------------------------------------------
 
 
-def command(seq, stream=CUE, p=(0.0, 0.0, 0.0), Om=(0.0, 0.0, 0.0), t=0.0):
+def command(seq, stream=CUE, p=(0.0, 0.0, 0.0), Om=(0.0, 0.0, 0.0), t=None):
+    """A motion command; its control time is seq periods (a producer's clock) unless given."""
+    t = seq * DT if t is None else t
     return MotionCommand(Header(PID, stream, seq, 0), 0, 0, t, tuple(p), (0, 0, 0), (0, 0, 0), (1, 0, 0, 0),
                          tuple(Om), (0, 0, 0), 0, wheels=(0.0, 0.0, 0.0))
 
@@ -377,7 +379,12 @@ def test_a_forged_small_jump_on_the_real_stream_costs_at_most_a_few_commands():
     for k in range(100, 120):
         t += DT
         taken.append(drv.on_command(command(k), t, 0) is not None)
-    assert taken[:2] == [False, False] and all(taken[2:])
+    # the gate takes the real stream back after two; the forged command's control time
+    # (ahead of the real one) makes the real ones late for at most LATE_ACCEPT_S
+    from atlas_cueing.runtime.drive_controller import LATE_ACCEPT_S
+
+    first = taken.index(True)
+    assert 2 <= first <= 2 + round(LATE_ACCEPT_S / DT) + 1 and all(taken[first:])
     assert drv.follower.counters["resync"] == 1
 
 
