@@ -199,6 +199,27 @@ class PerceptionConfig(_Model):
     otolith: OtolithModel = Field(default_factory=OtolithModel)
 
 
+class ZenohTlsConfig(_Model):
+    """Zenoh mutual TLS (``tls/HOST:PORT`` endpoints): every session shows a certificate
+    signed by ``root_ca_certificate`` and checks the other side's. The certificate's common
+    name is the session's identity, which the router's access control grants puts by
+    (``atlas-cueing router``; docs/deploy.md): ``kinematics`` alone on actuator/command,
+    ``cueing`` on motion/command, ``vehicle_publishers`` on vehicle/state, ``api`` on the
+    config and e-stop keys. ``atlas-cueing certs DIR`` makes a CA and one certificate per
+    stage. Paths are confined to the state and data directories like every config path.
+
+    ``verify_name_on_connect``: a connecting session checks that the router's certificate
+    names the host it dials (``certs --router-host``); off only for a test bench."""
+
+    root_ca_certificate: str
+    certificate: str
+    private_key: str
+    verify_name_on_connect: bool = True
+    #: identities (certificate common names) the router lets put vehicle/state: the source
+    #: stage, or an outside simulator's certificate (source.kind external)
+    vehicle_publishers: list[str] = Field(default_factory=lambda: ["source"], min_length=1)
+
+
 class ZenohConfig(_Model):
     """How the platform meets the Zenoh network.
 
@@ -225,12 +246,16 @@ class ZenohConfig(_Model):
     #: messages are dropped. zenoh's default is 2 (2 ms at 1 kHz on a busy 2-core machine);
     #: a local setting, the other sessions need not agree.
     tx_queue_batches: int = Field(default=16, ge=1, le=1024)
+    #: mutual TLS with certificates (None: plain TCP, the loopback default)
+    tls: ZenohTlsConfig | None = None
 
     @model_validator(mode="after")
     def _endpoints(self) -> ZenohConfig:
         for e in [*self.listen, *self.connect]:
             if "/" not in e or e.split("/", 1)[0] not in ("tcp", "udp", "tls", "quic", "unixsock-stream", "ws"):
                 raise ValueError(f"endpoint {e!r} is not of the form <protocol>/<address>, e.g. tcp/127.0.0.1:7447")
+            if e.startswith(("tls/", "quic/")) and self.tls is None:
+                raise ValueError(f"endpoint {e!r} needs zenoh.tls (the CA, this session's certificate and key)")
         return self
 
 

@@ -350,7 +350,11 @@ def confinement_problems(cfg: PlatformConfig, env: MachineEnvelope) -> list[tupl
             if host is not None and not is_loopback_host(host):
                 out.append((field, f"{endpoint!r} listens beyond loopback; a deployment across hosts needs "
                                    "allow_remote_network: true in the envelope file"))
-    for field, value in (("api.token_file", cfg.api.token_file), ("source.replay_file", cfg.source.replay_file)):
+    tls = cfg.zenoh.tls
+    paths = [("api.token_file", cfg.api.token_file), ("source.replay_file", cfg.source.replay_file)]
+    if tls is not None:
+        paths += [(f"zenoh.tls.{k}", getattr(tls, k)) for k in ("root_ca_certificate", "certificate", "private_key")]
+    for field, value in paths:
         if value is not None:
             why = path_problem(field, value, env.roots)
             if why:

@@ -1,4 +1,4 @@
-"""CLI commands of the service shells: serve, run, router, echo."""
+"""CLI commands of the service shells: serve, run, router, certs, echo."""
 
 from __future__ import annotations
 
@@ -141,23 +141,34 @@ def cmd_run(args: argparse.Namespace) -> int:
     print(f"atlas-cueing: platform {cfg.platform_id} on zenoh {public}; source {source}; "
           f"API http://{cfg.api.host}:{port}; config {config_path}; state in {state}", flush=True)
     token = resolve_token(cfg, state)
-    os.environ[TOKEN_ENV] = token  # for the api child only
     os.environ[ENVELOPE_ENV] = str(env_path.resolve())  # every child checks against the same envelope
     remote = ["--allow-remote-api"] if args.allow_remote_api else []
     extra = {st: list(remote) for st in STAGES}
     extra["api"] += ["--api-port", str(port)]
     try:
         sup = Supervisor(cfg, config_path, state, record_dir=Path(args.record) if args.record else None,
-                         extra_args=extra)
+                         extra_args=extra, child_env={"api": {TOKEN_ENV: token}})  # the api's alone
     except EndpointBusyError as err:
         raise UsageError(str(err)) from None
     return sup.run(args.duration)
 
 
 def cmd_router(args: argparse.Namespace) -> int:
+    from atlas_cueing.cli_common import UsageError
+
     from .router import run_router
 
-    return run_router(_cfg(args).zenoh, args.listen or ["tcp/127.0.0.1:7447"])
+    zc = _cfg(args).zenoh
+    for e in [*(args.listen or []), *(args.connect or [])]:
+        if e.startswith("tls/") and zc.tls is None:
+            raise UsageError(f"router: {e} needs zenoh.tls in the config (atlas-cueing certs DIR; docs/deploy.md)")
+    return run_router(zc, args.listen or ["tcp/127.0.0.1:7447"], args.connect)
+
+
+def cmd_certs(args: argparse.Namespace) -> int:
+    from .certs import cmd_certs as run
+
+    return run(args)
 
 
 def cmd_echo(args: argparse.Namespace) -> int:
@@ -215,8 +226,21 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
     ro = sub.add_parser("router", help="a zenoh router (zenoh's own router mode), for setups across hosts")
     ro.add_argument("--config")
-    ro.add_argument("--listen", action="append", default=None, metavar="ENDPOINT")
+    ro.add_argument("--listen", action="append", default=None, metavar="ENDPOINT",
+                    help="default tcp/127.0.0.1:7447; across hosts tls/0.0.0.0:7447 with zenoh.tls set")
+    ro.add_argument("--connect", action="append", default=None, metavar="ENDPOINT",
+                    help="another router (another site's) to link with (repeatable)")
     ro.set_defaults(func=cmd_router)
+
+    c = sub.add_parser("certs", help="make a small CA and one TLS certificate per stage (openssl) in DIR")
+    c.add_argument("dir", metavar="DIR")
+    c.add_argument("--router-host", action="append", default=None, metavar="NAME",
+                   help="a host name or address stages dial the router by (repeatable; "
+                        "localhost and 127.0.0.1 always)")
+    c.add_argument("--identity", action="append", default=None, metavar="NAME",
+                   help="make only these identities (repeatable; default: router, the stages, operator)")
+    c.add_argument("--days", type=int, default=825, help="validity of the certificates (default 825)")
+    c.set_defaults(func=cmd_certs)
 
     e = sub.add_parser("echo", help="print decoded messages of a key expression")
     e.add_argument("key_expr", help="e.g. atlas/atlas1/motion/command or 'atlas/**'")

@@ -120,15 +120,19 @@ class Child:
     backoff: float = 0.5
     next_start: float = 0.0
     exits: list[int] = field(default_factory=list)
+    env: dict[str, str] | None = None  # None: the supervisor's
 
     def start(self) -> None:
-        self.proc = subprocess.Popen(self.cmd, stdin=subprocess.DEVNULL)
+        self.proc = subprocess.Popen(self.cmd, stdin=subprocess.DEVNULL, env=self.env)
         self.started = time.monotonic()
 
 
 class Supervisor:
     def __init__(self, cfg: PlatformConfig, config_path: Path, state_dir: Path, record_dir: Path | None = None,
-                 stages: tuple[str, ...] = STAGE_ORDER, extra_args: dict[str, list[str]] | None = None) -> None:
+                 stages: tuple[str, ...] = STAGE_ORDER, extra_args: dict[str, list[str]] | None = None,
+                 child_env: dict[str, dict[str, str]] | None = None) -> None:
+        """``child_env``: variables for one stage alone (the API token for the api): no
+        other stage sees them, not even when the supervisor itself has them."""
         self.cfg = cfg
         self.state_dir = Path(state_dir)
         self.state_dir.mkdir(parents=True, exist_ok=True)
@@ -140,11 +144,13 @@ class Supervisor:
         self.endpoint = eps[-1]  # the supervisor's place in the stages' mesh
         self.public = list(cfg.zenoh.listen)  # the platform's well-known endpoint(s)
         self.children: dict[str, Child] = {}
+        private = {k for env in (child_env or {}).values() for k in env}
+        shared = {k: v for k, v in os.environ.items() if k not in private}
         for i, st in enumerate(stages):
             cmd = [sys.executable, "-m", "atlas_cueing_services", "serve", st, "--config", str(self.config_path),
                    "--zenoh-listen", eps[i], *connect_args("--zenoh-connect", eps, eps[i]),
                    "--state-dir", str(self.state_dir), *(extra_args or {}).get(st, [])]
-            self.children[st] = Child(st, cmd)
+            self.children[st] = Child(st, cmd, env={**shared, **(child_env or {}).get(st, {})})
         try:
             self.session = open_session(cfg.zenoh, listen=[self.endpoint, *self.public], connect=eps[:-1])
         except zenoh.ZError as err:

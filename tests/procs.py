@@ -145,3 +145,43 @@ def alive_stages(session: zenoh.Session, platform_id: str) -> set[str]:
         if r.ok is not None:
             out.add(str(r.ok.key_expr).rsplit("/", 1)[-1])
     return out
+
+
+def tls_zenoh(cfg: PlatformConfig, certs: Path, identity: str, **zenoh) -> PlatformConfig:
+    """``cfg`` as the holder of ``identity``'s certificate (from ``atlas-cueing certs``), a
+    zenoh client of the router; ``zenoh`` sets other keys of the section (endpoints)."""
+    tls = {"root_ca_certificate": str(certs / "ca.pem"), "certificate": str(certs / f"{identity}.pem"),
+           "private_key": str(certs / f"{identity}.key")}
+    zc = cfg.zenoh.model_validate({**cfg.zenoh.model_dump(), "mode": "client", "tls": tls, **zenoh})
+    return cfg.model_copy(update={"zenoh": zc})
+
+
+def start_router(cfg_path: Path, listen: list[str], log: Path, *connect: str) -> subprocess.Popen:
+    """``atlas-cueing router`` with ``cfg_path``'s zenoh section; waits until it listens."""
+    cmd = [sys.executable, "-m", "atlas_cueing_services", "router", "--config", str(cfg_path)]
+    for e in listen:
+        cmd += ["--listen", e]
+    for e in connect:
+        cmd += ["--connect", e]
+    p = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=log.open("w"), stderr=subprocess.STDOUT,
+                         env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        wait_for(lambda: p.poll() is not None or "listening on" in log.read_text(), 30, "the router listening")
+    except AssertionError:
+        stop_procs([p])
+        raise
+    if p.poll() is not None:
+        raise AssertionError(f"router exited {p.returncode}: {log.read_text()}")
+    return p
+
+
+def stop_procs(procs: list[subprocess.Popen]) -> None:
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()

@@ -1,0 +1,73 @@
+"""The deployment's config side, in process: zenoh TLS settings, their confinement, the
+router's access control as zenoh reads it, and the API token kept to the api stage."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import pytest
+from pydantic import ValidationError
+
+from atlas_cueing.config import PlatformConfig, default_config
+from atlas_cueing.envelope import check_config, default_envelope
+from atlas_cueing_services.api import TOKEN_ENV
+from atlas_cueing_services.runner import Supervisor
+from atlas_cueing_services.zsession import access_control, zenoh_config
+
+
+def _with_tls(tmp_path, **tls):
+    data = default_config().model_dump(mode="json")
+    data["zenoh"]["tls"] = {"root_ca_certificate": str(tmp_path / "ca.pem"), "certificate": str(tmp_path / "a.pem"),
+                            "private_key": str(tmp_path / "a.key"), **tls}
+    return data
+
+
+def test_a_tls_endpoint_without_certificates_is_refused_with_the_reason():
+    data = default_config().model_dump(mode="json")
+    data["zenoh"]["connect"] = ["tls/10.0.0.1:7447"]
+    with pytest.raises(ValidationError, match=r"tls/10\.0\.0\.1:7447.*needs zenoh\.tls"):
+        PlatformConfig.model_validate(data)
+
+
+def test_certificate_paths_are_confined_to_the_state_and_data_directories(tmp_path):
+    cfg = PlatformConfig.model_validate(_with_tls(tmp_path, private_key="/etc/ssh/ssh_host_ed25519_key"))
+    with pytest.raises(ValueError, match=r"zenoh\.tls\.private_key"):
+        check_config(cfg, default_envelope().confined(tmp_path))
+    ok = PlatformConfig.model_validate(_with_tls(tmp_path))
+    assert check_config(ok, default_envelope().confined(tmp_path)) is ok
+
+
+def test_zenoh_takes_the_tls_settings_and_the_access_control(tmp_path):
+    cfg = PlatformConfig.model_validate(_with_tls(tmp_path, verify_name_on_connect=False,
+                                                  vehicle_publishers=["jsbsim-host"]))
+    conf = zenoh_config(cfg.zenoh)
+    assert '"enable_mtls":true' in conf.get_json("transport/link/tls").replace(" ", "")
+    assert str(tmp_path / "a.key") in conf.get_json("transport/link/tls/connect_private_key")
+    acl = access_control(cfg.zenoh.tls)
+    conf.insert_json5("access_control", json.dumps(acl))  # zenoh's own parser accepts it
+    subjects = {s["id"]: s for s in acl["subjects"]}
+    assert subjects["vehicle-publishers"]["cert_common_names"] == ["jsbsim-host"]
+    granted = {p["subjects"][0]: [r for r in acl["rules"] if r["id"] in p["rules"]] for p in acl["policies"]}
+    puts = {who: {k for r in rules if "put" in r["messages"] and r["flows"] == ["ingress"] for k in r["key_exprs"]}
+            for who, rules in granted.items()}
+    assert puts["kinematics"] == {"atlas/*/actuator/command", "atlas/*/status/kinematics"}
+    assert puts["cueing"] == {"atlas/*/motion/command", "atlas/*/status/cueing"}
+    assert puts["api"] == {"atlas/*/config/**", "atlas/*/safety/estop", "atlas/*/status/api"}
+    assert puts["vehicle-publishers"] == {"atlas/*/vehicle/state"} and puts["tls"] == set()
+    assert acl["default_permission"] == "deny"
+
+
+def test_the_api_token_reaches_the_api_stage_alone(tmp_path, monkeypatch):
+    monkeypatch.setenv(TOKEN_ENV, "set-by-the-operator-0123456789")
+    cfg = default_config()
+    zc = cfg.zenoh.model_copy(update={"listen": []})
+    sup = Supervisor(cfg.model_copy(update={"zenoh": zc}), tmp_path / "p.yaml", tmp_path,
+                     child_env={"api": {TOKEN_ENV: "the-token-0123456789"}})
+    try:
+        assert sup.children["api"].env[TOKEN_ENV] == "the-token-0123456789"
+        for st in ("cueing", "kinematics", "source"):
+            env = sup.children[st].env
+            assert TOKEN_ENV not in env and env["PATH"] == os.environ["PATH"]
+    finally:
+        sup.session.close()

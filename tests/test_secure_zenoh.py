@@ -1,0 +1,104 @@
+"""Zenoh mutual TLS and the router's access control (docs/deploy.md): the real router
+(``atlas-cueing router``) in its own process, certificates from ``atlas-cueing certs``."""
+
+from __future__ import annotations
+
+import shutil
+import threading
+import time
+
+import pytest
+import yaml
+import zenoh
+from procs import make_config, start_router, stop_procs, tls_zenoh, wait_for
+
+from atlas_cueing import keys
+from atlas_cueing_services.certs import make_all
+from atlas_cueing_services.runner import free_ports
+from atlas_cueing_services.zsession import open_session, zenoh_config
+
+pytestmark = [pytest.mark.process,
+              pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is not installed")]
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("certs")
+    make_all(d)
+    return d
+
+
+@pytest.fixture
+def router(tmp_path, certs):
+    cfg, _ = make_config(tmp_path, "sec1")
+    ep = f"tls/127.0.0.1:{free_ports(1)[0]}"
+    rcfg = tls_zenoh(cfg, certs, "router")
+    path = tmp_path / "router.yaml"
+    path.write_text(yaml.safe_dump(rcfg.model_dump(mode="json")))
+    p = start_router(path, [ep], tmp_path / "router.log")
+    try:
+        yield cfg, ep
+    finally:
+        stop_procs([p])
+
+
+def test_only_the_kinematics_identity_gets_an_actuator_command_through(router, certs):
+    cfg, ep = router
+    act, motion = keys.key("sec1", keys.ACTUATOR_COMMAND), keys.key("sec1", keys.MOTION_COMMAND)
+    sessions = {n: open_session(tls_zenoh(cfg, certs, n, connect=[ep], listen=[]).zenoh)
+                for n in ("operator", "kinematics", "cueing")}
+    # another session of the operator's certificate: a session's own subscriber would see its
+    # puts without the router
+    sessions["rogue"] = open_session(tls_zenoh(cfg, certs, "operator", connect=[ep], listen=[]).zenoh)
+    got: list[tuple[str, bytes]] = []
+    lock = threading.Lock()
+
+    def on(s: zenoh.Sample) -> None:
+        with lock:
+            got.append((str(s.key_expr), s.payload.to_bytes()))
+
+    def count(k: str, payload: bytes) -> int:
+        with lock:
+            return sum(1 for kk, p in got if kk == k and p == payload)
+
+    try:
+        sub = sessions["operator"].declare_subscriber("atlas/**", on)
+        # the kinematics identity reaches the subscriber (so the subscription stands) ...
+        wait_for(lambda: sessions["kinematics"].put(act, b"drive") or count(act, b"drive") > 0, 20, "a put through")
+        # ... the cueing identity's own stream too, but its actuator commands never: both
+        # are put from one session in turn, so every motion/command that arrives was put
+        # after a rogue actuator command that would have arrived before it
+        for _ in range(50):
+            sessions["cueing"].put(act, b"rogue")
+            sessions["cueing"].put(motion, b"cue")
+            time.sleep(0.005)
+        wait_for(lambda: count(motion, b"cue") >= 10, 20, "cueing's own motion/command")
+        # the operator (read-only) can put nowhere
+        for _ in range(20):
+            sessions["rogue"].put(act, b"rogue")
+            sessions["rogue"].put(keys.config("sec1", "drives"), b"rogue")
+        sessions["kinematics"].put(act, b"last")
+        wait_for(lambda: count(act, b"last") > 0, 20, "the kinematics identity's last put")
+        sub.undeclare()
+    finally:
+        for s in sessions.values():
+            s.close()
+    assert count(act, b"rogue") == 0 and not any(p == b"rogue" for _, p in got), got[:5]
+
+
+def test_a_session_without_a_certificate_of_the_ca_cannot_connect(router, certs, tmp_path):
+    cfg, ep = router
+    # the CA only, no certificate of its own: zenoh's TLS client without mutual TLS
+    conf = zenoh_config(tls_zenoh(cfg, certs, "kinematics", connect=[ep], listen=[]).zenoh)
+    conf.insert_json5("transport/link/tls/connect_certificate", "null")
+    conf.insert_json5("transport/link/tls/connect_private_key", "null")
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):
+        zenoh.open(conf)
+    # a "kinematics" certificate of another CA
+    other_ca = tmp_path / "other-ca"
+    make_all(other_ca, identities=["kinematics"])
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):
+        open_session(tls_zenoh(cfg, other_ca, "kinematics", connect=[ep], listen=[]).zenoh)
+    # and the plain TCP session of a default config: no zenoh link to a TLS port
+    with pytest.raises(zenoh.ZError, match="Unable to connect"):
+        open_session(cfg.zenoh, connect=["tcp/" + ep.split("/", 1)[1]], listen=[], mode="client")
