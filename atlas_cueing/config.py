@@ -218,6 +218,9 @@ class ZenohTlsConfig(_Model):
     #: identities (certificate common names) the router lets put vehicle/state: the source
     #: stage, or an outside simulator's certificate (source.kind external)
     vehicle_publishers: list[str] = Field(default_factory=lambda: ["source"], min_length=1)
+    #: identities of the routers (another site's router links with its own certificate):
+    #: trusted to forward what their own clients were allowed to put
+    routers: list[str] = Field(default_factory=lambda: ["router"], min_length=1)
 
 
 class ZenohConfig(_Model):

@@ -23,6 +23,10 @@ def zenoh_config(zc: ZenohConfig, listen: list[str] | None = None, connect: list
     if zc.low_latency:
         conf.insert_json5("transport/unicast/lowlatency", "true")
         conf.insert_json5("transport/unicast/qos/enabled", "false")
+    # a lost router (or peer) is dialled again within a second, not zenoh's 4 s: the drives
+    # hold on their watchdog meanwhile
+    conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 250, "period_max_ms": 1000,
+                                                   "period_increase_factor": 2}))
     if zc.tls is not None:
         conf.insert_json5("transport/link/tls", json.dumps(tls_settings(zc.tls)))
     return conf
@@ -52,7 +56,8 @@ def access_control(tls: ZenohTlsConfig) -> dict:
     TLS link (so with a certificate of the CA) may subscribe, query and receive everything
     under ``atlas/``; each stage identity may put only its own stream and status, hold only
     its own liveliness token, and answer only its own queries; ``vehicle_publishers`` put
-    vehicle/state. Anything else is dropped at the router, so a session with the wrong
+    vehicle/state; another site's router (``routers``) forwards what its own clients were
+    let put. Anything else is dropped at the router, so a session with the wrong
     certificate cannot get a command through to a subscriber."""
     def under(parts: list[str]) -> list[str]:
         return [f"{keys.ROOT}/*/{p}" for p in parts]
@@ -64,11 +69,15 @@ def access_control(tls: ZenohTlsConfig) -> dict:
          "messages": ["put", "delete", "reply", "liveliness_token", "declare_queryable"]},
         {"id": "put-vehicle", "permission": "allow", "flows": ["ingress"], "messages": ["put"],
          "key_exprs": under([keys.VEHICLE_STATE])},
+        {"id": "forward", "permission": "allow", "flows": ["ingress"], "key_exprs": [f"{keys.ROOT}/**"],
+         "messages": ["put", "delete", "reply", "liveliness_token", "declare_queryable"]},
     ]
     subjects: list[dict] = [{"id": "tls", "link_protocols": ["tls"]},
-                            {"id": "vehicle-publishers", "cert_common_names": list(tls.vehicle_publishers)}]
+                            {"id": "vehicle-publishers", "cert_common_names": list(tls.vehicle_publishers)},
+                            {"id": "routers", "cert_common_names": list(tls.routers)}]
     policies: list[dict] = [{"rules": ["read", "deliver"], "subjects": ["tls"]},
-                            {"rules": ["put-vehicle"], "subjects": ["vehicle-publishers"]}]
+                            {"rules": ["put-vehicle"], "subjects": ["vehicle-publishers"]},
+                            {"rules": ["forward"], "subjects": ["routers"]}]
     for stage, grant in _WRITES.items():
         ids = [f"{stage}-put", f"{stage}-alive"]
         rules.append({"id": ids[0], "permission": "allow", "flows": ["ingress"], "messages": ["put", "delete"],

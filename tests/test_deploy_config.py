@@ -55,6 +55,7 @@ def test_zenoh_takes_the_tls_settings_and_the_access_control(tmp_path):
     assert puts["cueing"] == {"atlas/*/motion/command", "atlas/*/status/cueing"}
     assert puts["api"] == {"atlas/*/config/**", "atlas/*/safety/estop", "atlas/*/status/api"}
     assert puts["vehicle-publishers"] == {"atlas/*/vehicle/state"} and puts["tls"] == set()
+    assert puts["routers"] == {"atlas/**"}
     assert acl["default_permission"] == "deny"
 
 
