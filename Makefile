@@ -7,7 +7,7 @@ BIN    := $(VENV)/bin
 # Empty: the embedded default, kept (and changed over the API) in the state directory.
 CONFIG ?=
 
-.PHONY: run test test-fast lint bench clean
+.PHONY: run test test-fast lint bench clean docker docker-base docker-up docker-down docker-smoke
 
 $(BIN)/atlas-cueing: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -34,3 +34,49 @@ bench: $(BIN)/atlas-cueing
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache
+
+# -- Docker (docs/deploy.md) ------------------------------------------------------------------
+# `make docker`: the base image (Debian bookworm by mmdebstrap, made once: the rootfs tar is
+# kept in DOCKER_CACHE and the image in the engine), then the image, built with no network
+# from wheels downloaded here. `make docker-up` / `make docker-down`: the compose stack.
+DOCKER_BASE  ?= local/atlas-cueing-base:bookworm
+DOCKER_IMAGE ?= local/atlas-cueing:latest
+DOCKER_CACHE ?= $(HOME)/.cache/atlas-cueing
+COMPOSE      ?= docker-compose
+COMPOSE_ARGS ?= -p atlas-cueing -f docker/compose.yaml
+CTX          := build/docker
+PLATFORMS    := --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64
+
+docker-base:
+	@if docker image inspect $(DOCKER_BASE) >/dev/null 2>&1; then echo "docker: base $(DOCKER_BASE) present"; else \
+	  mkdir -p $(DOCKER_CACHE); \
+	  if [ ! -s $(DOCKER_CACHE)/bookworm-rootfs.tar ]; then \
+	    mmdebstrap --variant=minbase --include=python3,python3-venv,ca-certificates bookworm \
+	      $(DOCKER_CACHE)/bookworm-rootfs.tar.part && mv $(DOCKER_CACHE)/bookworm-rootfs.tar.part $(DOCKER_CACHE)/bookworm-rootfs.tar; \
+	  fi; \
+	  docker import $(DOCKER_CACHE)/bookworm-rootfs.tar $(DOCKER_BASE); \
+	fi
+
+# the dependencies' wheels: downloaded again only when pyproject.toml changes
+$(CTX)/wheels/.deps: pyproject.toml $(BIN)/atlas-cueing
+	rm -rf $(CTX)/wheels $(CTX)/project && mkdir -p $(CTX)/wheels $(CTX)/project
+	$(BIN)/pip wheel -q --no-deps -w $(CTX)/project .
+	$(BIN)/pip download -q --only-binary=:all: --python-version 3.11 --implementation cp $(PLATFORMS) \
+	  -d $(CTX)/wheels $(CTX)/project/atlas_cueing-*.whl
+	touch $@
+
+docker: docker-base $(CTX)/wheels/.deps
+	rm -rf $(CTX)/project && mkdir -p $(CTX)/project
+	$(BIN)/pip wheel -q --no-deps -w $(CTX)/project .
+	cp atlas_cueing/data/default.yaml $(CTX)/platform.yaml
+	docker build --network none --build-arg BASE_IMAGE=$(DOCKER_BASE) -t $(DOCKER_IMAGE) -f docker/Dockerfile $(CTX)
+
+docker-up:
+	ATLAS_IMAGE=$(DOCKER_IMAGE) $(COMPOSE) $(COMPOSE_ARGS) up -d
+
+docker-down:
+	ATLAS_IMAGE=$(DOCKER_IMAGE) $(COMPOSE) $(COMPOSE_ARGS) down
+
+# build, start, check (actuator commands on 127.0.0.1:7447, /healthz), always stop
+docker-smoke: $(BIN)/atlas-cueing
+	docker/smoke.sh
