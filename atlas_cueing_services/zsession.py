@@ -23,10 +23,6 @@ def zenoh_config(zc: ZenohConfig, listen: list[str] | None = None, connect: list
     if zc.low_latency:
         conf.insert_json5("transport/unicast/lowlatency", "true")
         conf.insert_json5("transport/unicast/qos/enabled", "false")
-    # a lost router (or peer) is dialled again within a second, not zenoh's 4 s: the drives
-    # hold on their watchdog meanwhile
-    conf.insert_json5("connect/retry", json.dumps({"period_init_ms": 250, "period_max_ms": 1000,
-                                                   "period_increase_factor": 2}))
     if zc.tls is not None:
         conf.insert_json5("transport/link/tls", json.dumps(tls_settings(zc.tls)))
     return conf
