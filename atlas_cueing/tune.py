@@ -170,7 +170,7 @@ def tune(cfg: PlatformConfig, recordings: Sequence[VehicleRecording], env: Machi
     base = with_mode(cfg, mode)
     classical = judge_all(classical_reference(cfg), recordings, tune_hz)
     n_eval = 0
-    best = (math.inf, None)
+    best: tuple[float, np.ndarray | None] = (math.inf, None)
 
     def cost(x: np.ndarray) -> float:
         nonlocal n_eval, best

@@ -38,7 +38,7 @@ def tls_settings(tls: ZenohTlsConfig) -> dict:
 
 #: What each identity (certificate common name) may put, declare as a queryable (and reply
 #: on) and hold a liveliness token on, beyond reading; keys under ``atlas/<any platform>/``.
-_WRITES = {
+_WRITES: dict[str, dict[str, list[str]]] = {
     "cueing": {"put": [keys.MOTION_COMMAND]},
     "kinematics": {"put": [keys.ACTUATOR_COMMAND], "queryable": [keys.PLATFORM_STATE]},
     "api": {"put": [f"{keys.CONFIG}/**", keys.ESTOP],
