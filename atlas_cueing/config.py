@@ -302,10 +302,9 @@ class StagesConfig(_Model):
     #: No valid motion command for this long: the drives brake to rest and hold.
     command_timeout_ms: float = Field(default=50.0, ge=2, le=1000)
     #: A late motion command is ridden through: the drives play out the last command's
-    #: horizon (cueing's own prediction) for up to this long, then brake to rest and hold.
-    #: 0: no horizon is sent, the drives brake after command_timeout_ms. Capped at
-    #: command_timeout_ms (a real loss brakes no later than without it).
-    ride_through_ms: float = Field(default=40.0, ge=0, le=1000)
+    #: horizon (cueing's own prediction) for up to this long; they brake to rest and hold
+    #: after command_timeout_ms as ever (the ride-through is capped at it). 0: no horizon.
+    ride_through_ms: float = Field(default=50.0, ge=0, le=1000)
 
     @property
     def ride_through_s(self) -> float:
@@ -371,10 +370,11 @@ class PlatformConfig(_Model):
                 f"stages.command_timeout_ms: {self.stages.command_timeout_ms:g} ms is less than three control "
                 f"periods ({3 * period_ms:g} ms at rates.control_hz={self.rates.control_hz:g}): one late command "
                 "would brake the drives")
-        if 0 < self.stages.ride_through_ms < 2 * period_ms:
+        if 0 < self.stages.ride_through_ms < 3 * period_ms:
             raise ValueError(
-                f"stages.ride_through_ms: {self.stages.ride_through_ms:g} ms is less than two control periods "
-                f"({2 * period_ms:g} ms): give at least that, or 0 for no ride-through")
+                f"stages.ride_through_ms: {self.stages.ride_through_ms:g} ms is less than three control periods "
+                f"({3 * period_ms:g} ms): a command counts as late after 2.5, so it would never ride through; "
+                "give at least that, or 0 for no ride-through")
         return self
 
     @model_validator(mode="after")

@@ -69,7 +69,7 @@ FLAGS: tuple[tuple[int, str, str], ...] = (
     (F_WHEEL_LIMITED, "WHEEL_LIMITED", "set by the kinematics stage when it limited the sphere's motion: its "
      "rate, acceleration or jerk, or a wheel's speed or acceleration"),
     (F_HELD, "HELD", "set by the kinematics stage while it brakes to rest and holds: no valid motion command "
-     "for `stages.ride_through_ms` (or `stages.command_timeout_ms` without a horizon), or the e-stop engaged"),
+     "followed for `stages.command_timeout_ms`, or the e-stop engaged"),
     (F_LIMITED, "LIMITED", "set by the kinematics stage when it limited the gantry command (beyond a limit, or "
      "tracking back to it)"),
     (F_RIDE_THROUGH, "RIDE_THROUGH", "set by the kinematics stage on the commands it plays out of the last motion "

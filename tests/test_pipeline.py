@@ -78,8 +78,9 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
     live = [c for c in motion if not c.flags & F_STALE_SOURCE]
     # commands at the control rate, on the control-time grid: one a tick (this subscriber may
     # miss one under load: the publisher drops rather than blocks; the seq says so)
+    # (or the stage caught a tick up unsent after waking two periods late: its seq is skipped)
     seq = np.array([c.header.seq for c in motion])
-    assert np.all(np.diff(seq) >= 1) and len(motion) >= 0.995 * (seq[-1] - seq[0] + 1)
+    assert np.all(np.diff(seq) >= 1) and len(motion) >= 0.98 * (seq[-1] - seq[0] + 1)
     np.testing.assert_allclose(np.diff([c.t_s for c in motion]), np.diff(seq) * DT, atol=1e-9)
     # the live stage computed exactly what the core computes from the same input, pushed
     # when it arrived (source_seq + 1 samples before each tick). A tick not seen (this

@@ -68,7 +68,7 @@ def _by_time(r):
     return {round(a.t_s / DT): a for a in r.out}
 
 
-@pytest.mark.parametrize("stall_ms", [10.0, 30.0])
+@pytest.mark.parametrize("stall_ms", [10.0, 30.0, 45.0])
 def test_a_stall_shorter_than_the_ride_through_is_invisible_at_the_drives(stall_ms, reference):
     r = fly_with_stall(stall_ms)
     rows = r.actuators()
@@ -184,7 +184,7 @@ def test_without_a_horizon_the_watchdog_times_out_as_before():
     assert held and r.drv.counters["holds"] == 1
 
 
-def test_a_ride_through_is_never_longer_than_the_watchdog_and_never_twitchy():
+def test_a_ride_through_is_never_longer_than_the_watchdog_and_never_too_short_to_ride():
     from pydantic import ValidationError
 
     data = default_config().model_dump()
@@ -194,7 +194,7 @@ def test_a_ride_through_is_never_longer_than_the_watchdog_and_never_twitchy():
     r = fly_with_stall(60.0, cfg, after_s=0.2)
     ridden = [a for a in r.out if a.flags & F_RIDE_THROUGH]
     assert 0 < len(ridden) <= 31 and r.drv.counters["holds"] == 1
-    data["stages"]["ride_through_ms"] = 1.5  # under two periods: every jitter would brake
+    data["stages"]["ride_through_ms"] = 1.5  # under three periods: it would never ride
     with pytest.raises(ValidationError, match="ride_through_ms"):
         type(default_config()).model_validate(data)
 
@@ -302,7 +302,7 @@ def test_a_step_of_link_latency_is_no_brake():
     check_within_limits(r.cfg, r.actuators())
 
 
-@pytest.mark.parametrize("stall_ms", [45.0, 100.0])
+@pytest.mark.parametrize("stall_ms", [65.0, 150.0])
 def test_after_a_hold_time_never_steps_back_and_nothing_is_replayed_at_once(stall_ms):
     r = DelayRig()
     r.load(maneuver("coordinated_turn", duration_s=6.0))

@@ -192,11 +192,12 @@ class CueingController:
         return self.tick(now, wall_ns)
 
     def _catch_up(self, now: float, wall_ns: int) -> None:
-        """Behind (this process stalled): the ticks missed are computed but not sent, and
-        only the newest is (the drives rode through the gap on the horizon; a burst of
-        commands for times they already passed would be replayed at once)."""
+        """Behind by two ticks or more (this process stalled): the ticks missed, but the last,
+        are computed and not sent (the drives rode through the gap on the horizon; a burst
+        of commands for times they already passed would be replayed at once). A tick a
+        little late still goes out, just before the next."""
         missed = 0
-        while now >= self.deadline + self.dt and missed < MAX_CATCH_UP_TICKS:
+        while now >= self.deadline + 2.0 * self.dt and missed < MAX_CATCH_UP_TICKS:
             self.check_stale(now)
             if self.stale and self.engine.has_input:
                 self.push_neutral()

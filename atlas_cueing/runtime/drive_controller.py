@@ -20,10 +20,11 @@ it plays out the last command's horizon (cueing's prediction of its next ticks),
 each period through the same limits, flagged RIDE_THROUGH, for up to
 ``stages.ride_through_ms``; commands that arrive for times already played out refresh the
 plan and are not played again, the first one ahead of it is followed (within the jerk
-limit: no step). Past the ride-through (or after ``stages.command_timeout_ms`` for a
-command without a horizon), and at once under e-stop, it brakes to rest and holds until a
-command is followed again. Time comes in as ``now`` [s] (monotonic), the header stamp as
-``wall_ns``; there is no clock, thread or socket here.
+limit: no step). After ``stages.command_timeout_ms`` without a followed command (the
+watchdog, as without a horizon; the ride-through is at most that long), and at once under
+e-stop, it brakes to rest and holds until a command is followed again. Time comes in as
+``now`` [s] (monotonic), the header stamp as ``wall_ns``; there is no clock, thread or
+socket here.
 """
 
 from __future__ import annotations
@@ -498,7 +499,8 @@ class DriveController:
             self._next_ride = now + self.dt
             return None
         sp = self._plan_at(t)
-        if sp is None:
+        if sp is None:  # played out: quiet until the watchdog's timeout
+            self.plan_n = 1
             return None
         if self.played_until is None:
             self.ride_since = now
@@ -529,31 +531,31 @@ class DriveController:
         timeout for a command without a horizon), or the plan played out."""
         if self.estop or self.last_cmd is None or self.holding:
             return True
-        quiet = now - self.last_cmd
-        if self.ride_through_s > 0 and (self.plan_n > 1 or self.played_until is not None):
-            return quiet > self.ride_through_s or (self.played_until is not None and
-                                                   self.t_s + self.dt > self.plan[self.plan_n - 1, 0] + 1e-9)
-        return quiet > self.cfg.stages.command_timeout_ms * 1e-3
+        return now - self.last_cmd > self.cfg.stages.command_timeout_ms * 1e-3
+
+    def _may_ride(self, now: float) -> bool:
+        """A plan to ride through on, and no followed command for no longer than the
+        ride-through (past it, or past the plan, the drives wait for the watchdog)."""
+        return (self.ride_through_s > 0 and self.plan_n > 1 and self.last_cmd is not None
+                and now - self.last_cmd <= self.ride_through_s)
 
     def next_wake(self, now: float) -> float:
         """When :meth:`watchdog` wants to run next [s]."""
         if self.must_hold(now):
             return max(self._next_hold, now)
-        if self.ride_through_s > 0 and self.plan_n > 1:
-            return max(self._next_ride, now)
-        return (self.last_cmd or now) + self.cfg.stages.command_timeout_ms * 1e-3 + 1e-4
+        timeout = (self.last_cmd or now) + self.cfg.stages.command_timeout_ms * 1e-3 + 1e-4
+        if self._may_ride(now):
+            return min(max(self._next_ride, now), timeout)
+        return timeout
 
     def watchdog(self, now: float, wall_ns: int) -> ActuatorCommand | None:
         """While commands flow: nothing. A command late: a tick ridden through on the plan.
         Past the ride-through, or under e-stop: one tick of braking to rest (gantry and
         sphere at their limits) and holding there, flagged HELD, at the control rate."""
         if not self.must_hold(now):
-            if self.ride_through_s > 0 and self.plan_n > 1 and now >= self._next_ride:
-                out = self._ride(now, wall_ns)
-                if out is not None:
-                    return out
-            if not self.must_hold(now):
-                return None
+            if self._may_ride(now) and now >= self._next_ride:
+                return self._ride(now, wall_ns)
+            return None
         if now < self._next_hold:
             return None
         self._next_hold = max(self._next_hold + self.dt, now)  # late: one tick, never a burst
