@@ -379,12 +379,9 @@ def test_a_forged_small_jump_on_the_real_stream_costs_at_most_a_few_commands():
     for k in range(100, 120):
         t += DT
         taken.append(drv.on_command(command(k), t, 0) is not None)
-    # the gate takes the real stream back after two; the forged command's control time
-    # (ahead of the real one) makes the real ones late for at most LATE_ACCEPT_S
-    from atlas_cueing.runtime.drive_controller import LATE_ACCEPT_S
-
-    first = taken.index(True)
-    assert 2 <= first <= 2 + round(LATE_ACCEPT_S / DT) + 1 and all(taken[first:])
+    # the gate takes the real stream back after two (the forged command's control time, 50
+    # periods ahead, is further than any ride-through gets ahead: the real ones are not late)
+    assert taken[:2] == [False, False] and all(taken[2:])
     assert drv.follower.counters["resync"] == 1
 
 

@@ -66,10 +66,13 @@ FLOOD_FACTOR = 1.5
 #: jitter on top.
 LATE_PERIODS = 2.5
 
-#: A command for a control time the drives are already past is late (not followed: time
-#: would step back, and a catch-up burst would be replayed at once); a stream whose commands
-#: stay late this long [s] runs on a clock behind the drives', and is followed from then on.
-LATE_ACCEPT_S = 0.01
+#: A command for a control time the drives have already ridden through is late (not
+#: followed: time would step back, and a backlog would be replayed at once); a ride gets at
+#: most ``ride_through_ms`` ahead, so a command further behind than that (and these periods
+#: of slack) is a new time base and is followed, as is any command when the drives have
+#: not ridden since the last one they followed (or hold).
+#: The ride stops at ``ride_through_ms``, so the stream always gets ahead again.
+LATE_SLACK_PERIODS = 3
 
 #: A ride-through this long (in ticks) or longer is logged (shorter ones are counted).
 LOG_RIDE_TICKS = 5
@@ -206,7 +209,6 @@ class DriveController:
         self.ride_ticks = 0
         self._next_ride = math.inf
         self._followed_stream: int | None = None
-        self._late_since: float | None = None
         self._t_followed = 0.0  # control time of the last followed command
 
     # -- configuration and e-stop ------------------------------------------------------------
@@ -408,11 +410,9 @@ class DriveController:
             # the watchdog brakes and holds from where the drives are, until both the
             # e-stop and cueing's own braking are over
             return None
-        if cmd.header.stream_id != self._followed_stream or cmd.t_s > self.t_s + 1e-9:
-            self._late_since = None
-        elif self._late_since is None:
-            self._late_since = now
-        if self._late_since is not None and now - self._late_since <= LATE_ACCEPT_S:
+        behind = self.t_s - cmd.t_s
+        if self.played_until is not None and cmd.header.stream_id == self._followed_stream and \
+                -1e-9 <= behind <= self.ride_through_s + LATE_SLACK_PERIODS * self.dt:
             # late: the drives are past its time already (played out of the plan, or held):
             # following it would step time back. Its horizon is the plan if it reaches
             # further, and the ride waits for the next command, the stream being alive
@@ -423,7 +423,7 @@ class DriveController:
                 self._next_ride = max(self._next_ride, now + LATE_PERIODS * self.dt)
             self.counters["late_commands"] += 1
             return None
-        self._followed_stream, self._late_since = cmd.header.stream_id, None
+        self._followed_stream = cmd.header.stream_id
         self._take_plan(cmd)
         if self.played_until is not None:
             self._ride_over(now, "commands back")
