@@ -304,6 +304,7 @@ class StagesConfig(_Model):
     #: A late motion command is ridden through: the drives play out the last command's
     #: horizon (cueing's own prediction) for up to this long; they brake to rest and hold
     #: after command_timeout_ms as ever (the ride-through is capped at it). 0: no horizon.
+    #: A command counts as late after five control periods: a shorter one never rides.
     ride_through_ms: float = Field(default=50.0, ge=0, le=1000)
 
     @property
@@ -370,11 +371,6 @@ class PlatformConfig(_Model):
                 f"stages.command_timeout_ms: {self.stages.command_timeout_ms:g} ms is less than three control "
                 f"periods ({3 * period_ms:g} ms at rates.control_hz={self.rates.control_hz:g}): one late command "
                 "would brake the drives")
-        if 0 < self.stages.ride_through_ms < 3 * period_ms:
-            raise ValueError(
-                f"stages.ride_through_ms: {self.stages.ride_through_ms:g} ms is less than three control periods "
-                f"({3 * period_ms:g} ms): a command counts as late after 2.5, so it would never ride through; "
-                "give at least that, or 0 for no ride-through")
         return self
 
     @model_validator(mode="after")

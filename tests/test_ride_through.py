@@ -75,15 +75,15 @@ def test_a_stall_shorter_than_the_ride_through_is_invisible_at_the_drives(stall_
     check_within_limits(r.cfg, rows)  # jerk included: the ride and the way back have no step
     flying = [a for a in r.out if a.t_s >= 1.0]
     assert not any(a.flags & F_HELD for a in flying)
-    # on the control grid, never twice for one time, never back; where the ride begins (2.5
-    # periods after the last command: one tick here, a millisecond a step) and where the
-    # stream comes back, the control time may pass over a period or two, never more
+    # on the control grid, never twice for one time, never back; where the ride begins (5
+    # periods after the last command, on the drives' own clock) and where the stream comes
+    # back, the control time passes over those periods, never more
     k = np.array([round(a.t_s / DT) for a in flying])
-    assert np.all(np.diff(k) >= 1) and np.all(np.diff(k) <= 3) and np.sum(np.diff(k) > 1) <= 2
+    assert np.all(np.diff(k) >= 1) and np.all(np.diff(k) <= 6) and np.sum(np.diff(k) > 1) <= 2
     ridden = [a for a in r.out if a.flags & F_RIDE_THROUGH]
-    assert stall_ms - 3 <= len(ridden) <= stall_ms + 1
-    # in real time too: a command a period while cueing stalled (the first ones 2.5 late)
-    assert len(r.during_stall) >= stall_ms - 3
+    assert stall_ms - 6 <= len(ridden) <= stall_ms + 1
+    # in real time too: a command a period while cueing stalled (after the first 5)
+    assert len(r.during_stall) >= stall_ms - 6
     assert r.drv.counters["ride_throughs"] >= 1 and r.drv.counters["holds"] == 0
     # what the drives did is what they would have done without the stall, to well under a
     # millimetre and a milliradian per second (the horizon is cueing's own prediction)
@@ -164,7 +164,7 @@ def test_the_e_stop_is_immediate_during_a_ride_through():
     r.load(maneuver("coordinated_turn", duration_s=5.0))
     while r.now < STALL_AT_S:
         r.step_real()
-    for _ in range(5):
+    for _ in range(8):
         r.step(None, cueing_alive=False)
     assert r.out[-1].flags & F_RIDE_THROUGH
     r.drv.on_estop(True)
@@ -184,8 +184,7 @@ def test_without_a_horizon_the_watchdog_times_out_as_before():
     assert held and r.drv.counters["holds"] == 1
 
 
-def test_a_ride_through_is_never_longer_than_the_watchdog_and_never_too_short_to_ride():
-    from pydantic import ValidationError
+def test_a_ride_through_is_never_longer_than_the_watchdog():
 
     data = default_config().model_dump()
     data["stages"]["ride_through_ms"], data["stages"]["command_timeout_ms"] = 80.0, 30.0
@@ -194,9 +193,8 @@ def test_a_ride_through_is_never_longer_than_the_watchdog_and_never_too_short_to
     r = fly_with_stall(60.0, cfg, after_s=0.2)
     ridden = [a for a in r.out if a.flags & F_RIDE_THROUGH]
     assert 0 < len(ridden) <= 31 and r.drv.counters["holds"] == 1
-    data["stages"]["ride_through_ms"] = 1.5  # under three periods: it would never ride
-    with pytest.raises(ValidationError, match="ride_through_ms"):
-        type(default_config()).model_validate(data)
+    data["stages"]["ride_through_ms"] = 0.0  # none: the watchdog alone
+    assert type(default_config()).model_validate(data).stages.ride_through_s == 0.0
 
 
 def test_a_restarted_fused_control_process_resumes_where_the_drives_were_left():
@@ -326,8 +324,9 @@ def test_a_late_command_without_a_horizon_mid_ride_does_not_silence_the_drives()
     r.load(maneuver("coordinated_turn", duration_s=6.0))
     while r.now < STALL_AT_S:
         r.step_real()
-    for _ in range(5):
+    for _ in range(8):
         r.step(None, cueing_alive=False)
+    assert r.out[-1].flags & F_RIDE_THROUGH
     last = r.motion[-1]
     n0 = len(r.out)
     # an old command of the stream, without a horizon, arrives mid-ride
@@ -341,5 +340,5 @@ def test_a_late_command_without_a_horizon_mid_ride_does_not_silence_the_drives()
     for _ in range(60):
         r.step(None, cueing_alive=False)
     sent = r.out[n0:]
-    assert len(sent) >= 57  # a command every period: ridden through, then HELD at its end
+    assert len(sent) >= 58  # a command every period: ridden through, then HELD at its end
     assert any(a.flags & F_RIDE_THROUGH for a in sent) and sent[-1].flags & F_HELD

@@ -61,10 +61,14 @@ MAX_MAGNITUDE = 1e4
 #: rate (a flood beyond it is refused and counted).
 FLOOD_FACTOR = 1.5
 
-#: A command this late (in periods past the previous one) is ridden through: cueing's ticks
-#: may come up to two periods apart (one runs early when input arrives), half a period of
-#: jitter on top.
-LATE_PERIODS = 2.5
+#: A command this late (in periods past the previous one) is ridden through. Cueing's ticks
+#: may come two periods apart (one runs early when input arrives) and scheduling jitter
+#: of a few periods is ordinary: the drives wait through that (a command they then get is
+#: followed exactly), and ride through what is longer (a stall).
+LATE_PERIODS = 5.0
+#: A late command during a ride: the next ride tick waits this long for the command after
+#: it (a stream come back on a later latency is met again within a tick or two).
+REANCHOR_PERIODS = 1.5
 
 #: A command for a control time the drives have already ridden through is late (not
 #: followed: time would step back, and a backlog would be replayed at once); a ride gets at
@@ -420,7 +424,7 @@ class DriveController:
                 nodes = cmd.horizon_nodes() if self.ride_through_s > 0 else None
                 if nodes is not None and nodes[-1, 0] > self.plan[self.plan_n - 1, 0] + 1e-9:
                     self._take_plan(cmd)
-                self._next_ride = max(self._next_ride, now + LATE_PERIODS * self.dt)
+                self._next_ride = max(self._next_ride, now + REANCHOR_PERIODS * self.dt)
             self.counters["late_commands"] += 1
             return None
         self._followed_stream = cmd.header.stream_id
