@@ -58,6 +58,7 @@ from ..messages import (
 )
 from ..safety import Limits, PlatformState
 from ..washout import C_OM, C_P, N_STATE, S_A, S_OM, S_P, S_Q, S_V
+from .drive_controller import LATE_PERIODS
 from .streams import StreamFollower
 
 NEUTRAL = np.array([0.0, 0.0, -G0, 0.0, 0.0, 0.0])
@@ -192,12 +193,14 @@ class CueingController:
         return self.tick(now, wall_ns)
 
     def _catch_up(self, now: float, wall_ns: int) -> None:
-        """Behind by two ticks or more (this process stalled): the ticks missed, but the last,
-        are computed and not sent (the drives rode through the gap on the horizon; a burst
-        of commands for times they already passed would be replayed at once). A tick a
-        little late still goes out, just before the next."""
+        """Behind by as long as the drives wait before they ride through (this process
+        stalled): the ticks missed, but the last, are computed and not sent (the drives rode
+        through the gap on the horizon; a burst of commands for times they already passed
+        would be replayed at once). Less late, every tick still goes out."""
         missed = 0
-        while now >= self.deadline + 2.0 * self.dt and missed < MAX_CATCH_UP_TICKS:
+        if now < self.deadline + LATE_PERIODS * self.dt:
+            return  # a little late: the ticks go out one after the other, the drives follow each
+        while now >= self.deadline + self.dt and missed < MAX_CATCH_UP_TICKS:
             self.check_stale(now)
             if self.stale and self.engine.has_input:
                 self.push_neutral()
