@@ -78,13 +78,12 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
     live = [c for c in motion if not c.flags & F_STALE_SOURCE]
     # commands at the control rate, on the control-time grid: one a tick (this subscriber may
     # miss one under load: the publisher drops rather than blocks; the seq says so)
-    # (or the stage caught a tick up unsent after waking two periods late: its seq is skipped)
     seq = np.array([c.header.seq for c in motion])
-    assert np.all(np.diff(seq) >= 1) and len(motion) >= 0.98 * (seq[-1] - seq[0] + 1)
+    assert np.all(np.diff(seq) >= 1) and len(motion) >= 0.995 * (seq[-1] - seq[0] + 1)
     np.testing.assert_allclose(np.diff([c.t_s for c in motion]), np.diff(seq) * DT, atol=1e-9)
     # the live stage computed exactly what the core computes from the same input, pushed
     # when it arrived (source_seq + 1 samples before each tick). A tick not seen (this
-    # subscriber missed it, or the stage caught it up unsent after a late wake) is in the
+    # subscriber missed it) is in the
     # reference with the input of the ticks around it when they agree; judged up to the
     # first tick where they do not (the reference needs every input and every tick)
     vseq = np.array([v.header.seq for v in states])
@@ -119,8 +118,10 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
         if a.flags & (F_WHEEL_LIMITED | F_LIMITED):
             off.append((np.abs(np.subtract(a.wheel_speed, c.wheels)).max(), np.abs(np.subtract(a.axis_pos, c.p)).max()))
             continue
-        np.testing.assert_array_equal(a.axis_pos, c.p)
-        np.testing.assert_array_equal(a.axis_vel, c.v)
+        # unchanged (to rounding: after a ride-through the drives pass the command on from
+        # their own state, 1e-11 m off)
+        np.testing.assert_allclose(a.axis_pos, c.p, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(a.axis_vel, c.v, rtol=0, atol=1e-9)
         np.testing.assert_allclose(a.wheel_speed, c.wheels, atol=1e-12)
         n_checked += 1
     assert n_checked + len(off) > 0.95 * len(live), (n_checked, len(off), len(live))

@@ -58,7 +58,6 @@ from ..messages import (
 )
 from ..safety import Limits, PlatformState
 from ..washout import C_OM, C_P, N_STATE, S_A, S_OM, S_P, S_Q, S_V
-from .drive_controller import LATE_PERIODS
 from .streams import StreamFollower
 
 NEUTRAL = np.array([0.0, 0.0, -G0, 0.0, 0.0, 0.0])
@@ -69,9 +68,6 @@ REANCHOR_AHEAD_S = 0.5
 REFUSALS_RESTART_S = 0.25
 #: Vehicle samples a second admitted from the source (floods beyond it are refused).
 MAX_SOURCE_RATE_HZ = 4000.0
-#: Ticks a stalled controller catches up on (computed, not sent) before it gives up and
-#: lets its clock lag (an overrun).
-MAX_CATCH_UP_TICKS = 1000
 #: A motion command beyond these is not a cue but a fault: recover [rad/s], [x stroke].
 SANE_OMEGA_RAD_S = 50.0
 SANE_STROKE = 1.5
@@ -186,28 +182,11 @@ class CueingController:
             self.deadline = now
         return cmd
 
-    def _timer_tick(self, now: float, wall_ns: int) -> MotionCommand | None:
+    def _timer_tick(self, now: float, wall_ns: int) -> MotionCommand:
         self.check_stale(now)
         if self.stale and self.engine.has_input:
             self.push_neutral()
         return self.tick(now, wall_ns)
-
-    def _catch_up(self, now: float, wall_ns: int) -> None:
-        """Behind by as long as the drives wait before they ride through (this process
-        stalled): the ticks missed, but the last, are computed and not sent (the drives rode
-        through the gap on the horizon; a burst of commands for times they already passed
-        would be replayed at once). Less late, every tick still goes out."""
-        missed = 0
-        if now < self.deadline + LATE_PERIODS * self.dt:
-            return  # a little late: the ticks go out one after the other, the drives follow each
-        while now >= self.deadline + self.dt and missed < MAX_CATCH_UP_TICKS:
-            self.check_stale(now)
-            if self.stale and self.engine.has_input:
-                self.push_neutral()
-            self.tick(now, wall_ns, send=False)
-            missed += 1
-        if missed:
-            self.counters["ticks_caught_up"] += missed
 
     # -- input -------------------------------------------------------------------------------
 
@@ -360,11 +339,8 @@ class CueingController:
         self.braking = good
         self.recover_pending = True
 
-    def tick(self, now: float, wall_ns: int, send: bool = True) -> MotionCommand | None:
-        """One control tick; the next deadline moves one period. ``send=False``: a tick
-        caught up on after a stall, computed and not sent (its seq skipped)."""
-        if send:
-            self._catch_up(now, wall_ns)
+    def tick(self, now: float, wall_ns: int) -> MotionCommand:
+        """One control tick; the next deadline moves one period."""
         tau = self.tau
         flags = F_STALE_SOURCE if self.stale else 0
         horizon = None
@@ -391,11 +367,6 @@ class CueingController:
                 row = self._brake_row()
                 flags |= F_STALE_SOURCE
                 self._horizon = None
-        if not send:  # its seq is skipped: the stream shows a tick not sent
-            self.seq += 1
-            self.k += 1
-            self.deadline += self.dt
-            return None
         h = Header(self.pid, self.stream_id, self.seq, wall_ns)
         cmd = MotionCommand.from_row(h, self.src_seq, self.src_stamp, tau, row, flags, horizon)
         if not self.stale and self.src_seq != self._latency_seq:

@@ -498,10 +498,7 @@ class DriveController:
     def _ride(self, now: float, wall_ns: int) -> ActuatorCommand | None:
         """One tick played out of the plan, within the limits; None when the plan is over
         (or this period is played already)."""
-        t = self._grid_t(now)
-        if t <= self.t_s + 1e-12:
-            self._next_ride = now + self.dt
-            return None
+        t = self.t_s + self.dt
         sp = self._plan_at(t)
         if sp is None:  # played out: quiet until the watchdog's timeout
             self.plan_n = 1
@@ -519,14 +516,6 @@ class DriveController:
         flags, src_seq, src_stamp = self._plan_meta
         flags |= F_RIDE_THROUGH | (F_WHEEL_LIMITED if lim_s else 0) | (F_LIMITED if lim_g else 0)
         return self._actuator(flags, src_seq, src_stamp, wall_ns)
-
-    def _grid_t(self, now: float) -> float:
-        """The control time of now on the grid of the last followed command: the drives'
-        own clock while they ride through or hold (played ticks keep to wall time, so the
-        stream, when it comes back, is met where it is)."""
-        if self.last_cmd is None:
-            return self.t_s + self.dt
-        return self._t_followed + math.floor((now - self.last_cmd) / self.dt + 1e-9) * self.dt
 
     # -- the watchdog --------------------------------------------------------------------------
 
@@ -580,7 +569,7 @@ class DriveController:
         self._sphere(np.zeros(3), np.zeros(3))
         for x in (self.s.v, self.s.a, self.s.Omega, self.s.Omega_dot):
             x[np.abs(x) < 1e-12] = 0.0
-        self.t_s = max(self.t_s + self.dt, self._grid_t(now))
+        self.t_s += self.dt
         return self._actuator(F_HELD | (F_ESTOP if self.estop else 0), 0, 0, wall_ns)
 
     # -- what the drives hold --------------------------------------------------------------------
