@@ -15,7 +15,7 @@ import pytest
 
 from atlas_cueing import keys
 from atlas_cueing.maneuvers import euler_columns, maneuver
-from atlas_cueing.messages import F_HELD
+from atlas_cueing.messages import F_HELD, F_RIDE_THROUGH
 from atlas_cueing.vehicle_io import write_vehicle_csv
 from tests.procs import Mesh, make_config, wait_for
 
@@ -89,6 +89,6 @@ def test_a_fused_control_process_is_both_stages_to_everyone_else(tmp_path):
     assert status["kinematics"]["pid"] == status["cueing"]["pid"] == control.pid
     assert len(motion) > 2000 and len(act) > 2000
     by_t = {c.t_s: c for c in motion}
-    followed = [a for a in act if a.t_s in by_t and not a.flags & F_HELD]
+    followed = [a for a in act if a.t_s in by_t and not a.flags & (F_HELD | F_RIDE_THROUGH)]
     assert len(followed) > 1500
     assert all(a.source_seq == by_t[a.t_s].source_seq for a in followed)
