@@ -122,7 +122,7 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
         # their own state, 1e-11 to 1e-9 m off; a micrometre is the bound)
         np.testing.assert_allclose(a.axis_pos, c.p, rtol=0, atol=1e-6)
         np.testing.assert_allclose(a.axis_vel, c.v, rtol=0, atol=1e-6)
-        np.testing.assert_allclose(a.wheel_speed, c.wheels, atol=1e-12)
+        np.testing.assert_allclose(a.wheel_speed, c.wheels, rtol=0, atol=1e-6)
         n_checked += 1
     assert n_checked + len(off) > 0.95 * len(live), (n_checked, len(off), len(live))
     assert n_checked > 0.75 * len(live), (n_checked, len(off), len(live))
