@@ -14,10 +14,9 @@ import time
 import pytest
 
 from atlas_cueing import keys
-from atlas_cueing.maneuvers import euler_columns, maneuver
 from atlas_cueing.messages import F_HELD, F_RIDE_THROUGH
-from atlas_cueing.vehicle_io import write_vehicle_csv
 from tests.procs import Mesh, make_config, wait_for
+from tests.test_pipeline import write_maneuver
 
 pytestmark = pytest.mark.process
 
@@ -25,9 +24,7 @@ pytestmark = pytest.mark.process
 def test_a_20_ms_stall_of_cueing_is_invisible_at_the_drives(tmp_path):
     pid = f"r{random.getrandbits(32):08x}"
     cfg, cfg_path = make_config(tmp_path, pid, stages={"control_process": "split"})
-    rec = maneuver("coordinated_turn", duration_s=14.0)
-    csv_path = tmp_path / "turn.csv"
-    write_vehicle_csv(csv_path, rec, euler_columns(rec))
+    csv_path = write_maneuver(tmp_path, "coordinated_turn", 14.0)
     mesh = Mesh(4, cfg_path, tmp_path)
     stalls: list[tuple[float, float]] = []  # (SIGSTOP, SIGCONT) monotonic times
     try:
@@ -72,9 +69,7 @@ def test_a_fused_control_process_is_both_stages_to_everyone_else(tmp_path):
     and report, both streams are published, the drives follow cueing's commands."""
     pid = f"f{random.getrandbits(32):08x}"
     cfg, cfg_path = make_config(tmp_path, pid, stages={"control_process": "fused"})
-    rec = maneuver("coordinated_turn", duration_s=8.0)
-    csv_path = tmp_path / "turn.csv"
-    write_vehicle_csv(csv_path, rec, euler_columns(rec))
+    csv_path = write_maneuver(tmp_path, "coordinated_turn", 8.0)
     mesh = Mesh(3, cfg_path, tmp_path)
     try:
         control = mesh.serve("control")
