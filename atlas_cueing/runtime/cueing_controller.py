@@ -29,7 +29,8 @@ cueing resumes from where the drives brought the platform to rest.
 Horizon. Every command carries what the next ticks will command if no new vehicle state
 comes (``CueingEngine.predict``: the engine's ticks run ahead on copies of its state), as
 ``HORIZON_NODES`` setpoints ``h`` apart covering ``stages.ride_through_ms`` from any command
-that carries it; it is refreshed every ``h``. The drive side plays it out when a command
+that carries it; it is refreshed every ``h`` and after new input (at most every
+``INPUT_REFRESH_TICKS``). The drive side plays it out when a command
 is late (``DriveController``), so a stall of this process is not a brake at the drives.
 While braking (e-stop, recovery, no input) commands carry no horizon.
 """
@@ -71,6 +72,11 @@ MAX_SOURCE_RATE_HZ = 4000.0
 #: A motion command beyond these is not a cue but a fault: recover [rad/s], [x stroke].
 SANE_OMEGA_RAD_S = 50.0
 SANE_STROKE = 1.5
+
+#: After new input the horizon is predicted again at the next tick, but no sooner than this
+#: many ticks after the last prediction (each costs ~50 engine ticks: a source at the control
+#: rate would otherwise pay them every tick). The horizon is at most this old after new input.
+INPUT_REFRESH_TICKS = 4
 
 
 @dataclass(frozen=True)
@@ -121,6 +127,7 @@ class CueingController:
         self._nodes = np.zeros((HORIZON_NODES, HORIZON_NODE.size))
         self._horizon: tuple[float, float, tuple] | None = None  # (t0 [s], step [s], nodes), as sent
         self._horizon_k = 0  # the tick at which it is refreshed
+        self._horizon_made_k = -INPUT_REFRESH_TICKS  # the tick it was predicted at
         self.horizon_ticks = horizon_step_ticks(cfg)
 
     # -- the horizon -------------------------------------------------------------------------
@@ -135,6 +142,7 @@ class CueingController:
             return
         self.engine.predict(tau, h, self._nodes)
         self._horizon_k = self.k + h
+        self._horizon_made_k = self.k
         ok = np.isfinite(self._nodes).all() and float(np.abs(self._nodes[:, 9:12]).max()) <= SANE_OMEGA_RAD_S
         self._horizon = (tau, h * self.dt, tuple(self._nodes.ravel().tolist())) if ok else None
         if not ok:
@@ -269,7 +277,9 @@ class CueingController:
         if t <= self.last_pushed_t:
             return self._refuse("time_not_increasing", f"vehicle time {vs.t_s:.6f} s does not increase", now)
         self.engine.push(t, z[:3], z[3:], np.asarray(vs.q_NB))
-        self._horizon_k = self.k  # predicted again from the new input at the next tick
+        # predicted again from the new input at the next tick, but not more often than every
+        # INPUT_REFRESH_TICKS (a source at the control rate would predict at every tick)
+        self._horizon_k = min(self._horizon_k, self._horizon_made_k + INPUT_REFRESH_TICKS)
         self.last_pushed_t = t
         self.last_rx = now
         self.last_sample = (vs.t_s, z)

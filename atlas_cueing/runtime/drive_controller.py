@@ -37,7 +37,6 @@ import numpy as np
 
 from ..config import PlatformConfig
 from ..envelope import MachineEnvelope, process_envelope
-from ..frames import qexp, qmul, qnormalize
 from ..kinematics import geometry_from_config
 from ..messages import (
     F_ESTOP,
@@ -51,7 +50,7 @@ from ..messages import (
     Header,
     MotionCommand,
 )
-from ..workspace import follow_axis
+from .drive_tick import SETPOINT_SIZE, drive_tick, ease_into_limits, warm_up
 from .streams import StreamFollower
 
 #: A command field beyond this (SI units) is a fault, refused before any arithmetic.
@@ -93,6 +92,11 @@ class DriveState:
     q: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
     Omega: np.ndarray = field(default_factory=lambda: np.zeros(3))
     Omega_dot: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+    def __post_init__(self) -> None:
+        # own, contiguous float64 copies: the compiled drive tick moves them in place
+        for name in ("p", "v", "a", "q", "Omega", "Omega_dot"):
+            setattr(self, name, np.array(getattr(self, name), dtype=np.float64))
 
     def at_rest(self, tol: float = 1e-9) -> bool:
         return bool(max(np.abs(self.v).max(), np.abs(self.a).max(), np.abs(self.Omega).max(),
@@ -140,35 +144,9 @@ class DriveLimits:
         self.sphere_rate = min(d.max_sphere_rate_rad_s, env.sphere.rate_rad_s.max)
         self.sphere_accel = min(d.max_sphere_accel_rad_s2, env.sphere.accel_rad_s2.max)
         self.sphere_jerk = min(d.max_sphere_jerk_rad_s3, env.sphere.jerk_rad_s3.max)
-
-
-def _stop_distance(v_out: float, a_out: float, A: float, J: float) -> float:
-    """How far an axis moving outward at v_out [m/s] with acceleration a_out [m/s^2] still
-    goes before it stops, on the braking curve of ``workspace.bounded_step`` (deceleration
-    A/2 after a jerk ramp of 2 A / J; a_out first brought to zero at J/2)."""
-    ta = 2.0 * max(a_out, 0.0) / J
-    v = max(v_out, 0.0) + max(a_out, 0.0) * ta
-    tj = 2.0 * A / J
-    return v * ta + v * tj + v * v / A
-
-
-def _stop_at(p: float, v: float, a: float, A: float, J: float, dt: float) -> float:
-    """|Where an axis at p [m] moving at v [m/s] stops| on that braking curve, towards the
-    end it moves to, with a margin of two ticks."""
-    way = 1.0 if v >= 0 else -1.0
-    return abs(p + way * (_stop_distance(abs(v), a * way, A, J) + 2.0 * abs(v) * dt))
-
-
-def _clip_norm(x: np.ndarray, bound: float) -> tuple[np.ndarray, bool]:
-    n = float(np.linalg.norm(x))
-    if n > bound:
-        return x * (bound / n), True
-    return x, False
-
-
-def integrate_attitude(q: np.ndarray, Omega_W: np.ndarray, dt: float) -> np.ndarray:
-    """q_WC after turning at Omega (in W) for dt: q <- exp(Omega dt) q."""
-    return np.array(qnormalize(qmul(qexp(tuple(Omega_W * dt)), tuple(q))))
+        #: the sphere's limits in ``drive_tick.SPHERE_LIMITS`` order
+        self.s_lim = np.array([self.sphere_rate, self.sphere_accel, self.sphere_jerk, self.wheel_speed,
+                               self.wheel_accel])
 
 
 class DriveController:
@@ -186,9 +164,10 @@ class DriveController:
         # limits in force: the config's, or on the way to them after a tighter config
         L = self.lim
         self.P_eff, self.V_eff, self.A_eff, self.J_eff = L.P.copy(), L.V.copy(), L.A.copy(), L.J.copy()
-        self.Vs_eff, self.As_eff, self.Js_eff = L.sphere_rate, L.sphere_accel, L.sphere_jerk
-        self.Ws_eff, self.Aw_eff = L.wheel_speed, L.wheel_accel
+        self.s_eff = L.s_lim.copy()  # the sphere's, in drive_tick.SPHERE_LIMITS order
+        self._c = np.zeros(SETPOINT_SIZE)  # the setpoint of a tick (p, v, a, Omega, Omega_dot)
         self._ease_into_limits()
+        warm_up(self.lim)  # nothing compiles (seconds, on a cold cache) at the first command
         self.follower = StreamFollower(takeover_s=cfg.stages.command_timeout_ms * 1e-3,
                                        rate_hz=FLOOD_FACTOR * cfg.rates.control_hz, burst=50.0)
         self.t_s = 0.0
@@ -240,120 +219,32 @@ class DriveController:
         the new limits (so braking keeps the capacity the motion was planned with); the
         velocity limit comes down at half the deceleration limit; the stroke in force never
         ends inside the point where the present motion can stop (it comes in as the axis
-        does, tracking a command clipped to the new stroke).
+        does, tracking a command clipped to the new stroke). The sphere's speed limit in
+        force never falls below where the sphere still goes while its outward acceleration
+        is taken to zero within the jerk limit (a limit met while accelerating is no step).
+        (Computed by ``drive_tick.ease_into_limits``; every drive tick does this first.)
         """
-        s, lim, dt = self.s, self.lim, self.dt
-        for i in range(3):
-            p, v, a = s.p[i], s.v[i], s.a[i]
-            inside = (abs(p) <= lim.P[i] and abs(v) <= lim.V[i] and abs(a) <= lim.A[i]
-                      and _stop_at(p, v, a, lim.A[i], lim.J[i], dt) <= 0.9 * lim.P[i])
-            if inside:
-                self.A_eff[i], self.J_eff[i] = lim.A[i], lim.J[i]
-            else:
-                self.A_eff[i], self.J_eff[i] = max(lim.A[i], self.A_eff[i]), max(lim.J[i], self.J_eff[i])
-            self.V_eff[i] = max(lim.V[i], min(self.V_eff[i] - 0.5 * self.A_eff[i] * dt, max(abs(v), lim.V[i])))
-            reach = max(abs(p), _stop_at(p, v, a, self.A_eff[i], self.J_eff[i], dt))
-            self.P_eff[i] = max(lim.P[i], min(self.P_eff[i], reach))
-        G = lim.G
-        om, al = float(np.linalg.norm(s.Omega)), float(np.linalg.norm(s.Omega_dot))
-        ws, wa = float(np.abs(G @ s.Omega).max()), float(np.abs(G @ s.Omega_dot).max())
-        inside = om <= lim.sphere_rate and al <= lim.sphere_accel and ws <= lim.wheel_speed and wa <= lim.wheel_accel
-        if inside:
-            self.As_eff, self.Js_eff, self.Aw_eff = lim.sphere_accel, lim.sphere_jerk, lim.wheel_accel
-        else:
-            self.As_eff = max(lim.sphere_accel, self.As_eff)
-            self.Js_eff = max(lim.sphere_jerk, self.Js_eff)
-            self.Aw_eff = max(lim.wheel_accel, self.Aw_eff)
-        # ... but never below where the sphere's speed still goes while its outward
-        # acceleration a is taken to zero within the jerk limit (a^2 / J on the braking
-        # curve of _sphere, and a tick): a limit met while accelerating is no step
-        floor, floor_w = 0.0, 0.0
-        if om > 1e-12:
-            r = s.Omega / om
-            a_out = float(s.Omega_dot @ r)
-            if a_out > 0.0:
-                floor = om + a_out * a_out / self.Js_eff + 2.0 * a_out * dt
-                floor_w = float(np.abs(G @ r).max()) * floor
-        self.Vs_eff = max(lim.sphere_rate, min(self.Vs_eff - 0.5 * self.As_eff * dt, max(om, lim.sphere_rate)),
-                          min(floor, self.Vs_eff))
-        self.Ws_eff = max(lim.wheel_speed, min(self.Ws_eff - 0.5 * self.Aw_eff * dt, max(ws, lim.wheel_speed)),
-                          min(floor_w, self.Ws_eff))
+        s, L = self.s, self.lim
+        ease_into_limits(s.p, s.v, s.a, s.Omega, s.Omega_dot, L.P, L.V, L.A, L.J, self.P_eff, self.V_eff,
+                         self.A_eff, self.J_eff, L.s_lim, self.s_eff, L.G, self.dt)
 
     # -- one drive tick -----------------------------------------------------------------------
 
-    def _gantry(self, p_c, v_c, a_c) -> bool:
-        """One tick towards a commanded (p, v, a) in W, within the limits in force."""
-        s, lim = self.s, self.lim
-        limited = False
-        for i in range(3):
-            pc = min(max(p_c[i], -lim.P[i]), lim.P[i])
-            p, v, a, clamped = follow_axis(s.p[i], s.v[i], s.a[i], pc, v_c[i], a_c[i], self.P_eff[i], self.V_eff[i],
-                                           self.A_eff[i], self.J_eff[i], lim.kp, lim.kv, self.dt)
-            if clamped:
-                self.counters["position_clamps"] += 1
-            if abs(a - a_c[i]) > 1e-9 * max(1.0, abs(a_c[i])) or pc != p_c[i]:
-                limited = True
-            s.p[i], s.v[i], s.a[i] = p, v, a
-        return limited
-
-    def _sphere(self, Om_c: np.ndarray, Omd_c: np.ndarray) -> bool:
-        """One tick of the sphere towards a commanded Omega (with its Omega_dot), in W.
-
-        alpha_ref = Omd_c + e / dt, e = Om_c - (Omega + Omd_c dt) the error left after the
-        command's own acceleration, its closing part no faster than sqrt(J |e|) (no
-        overshoot at half the jerk limit); then jerk, acceleration and wheel-acceleration
-        limits on the change, and a speed bound approached on a braking curve.
-        """
-        s, lim, dt = self.s, self.lim, self.dt
-        G = lim.G
-        limited = False
-        e = Om_c - (s.Omega + Omd_c * dt)
-        en = float(np.linalg.norm(e))
-        corr = e / dt
-        close = math.sqrt(self.Js_eff * en)
-        if en / dt > close:
-            corr = corr * (close / (en / dt))
-            limited = True
-        alpha = Omd_c + corr
-        # speed: the bound along the present direction of motion (the sphere's own, and the
-        # speed at which the first wheel saturates), approached on a braking curve
-        om = float(np.linalg.norm(s.Omega))
-        if om > 1e-12:
-            r = s.Omega / om
-            v_dir = min(self.Vs_eff, self.Ws_eff / max(float(np.abs(G @ r).max()), 1e-12))
-            margin = v_dir - om
-            a_out = float(alpha @ r)
-            a_max = min(math.sqrt(self.Js_eff * margin) if margin > 0 else -math.sqrt(-self.Js_eff * margin),
-                        margin / dt)
-            if a_out > a_max:
-                alpha = alpha + (a_max - a_out) * r
-                limited = True
-        # jerk on the change of acceleration, then the acceleration limits
-        if not np.isfinite(alpha).all():  # cannot happen for a command within MAX_MAGNITUDE
-            alpha = -s.Omega_dot.copy()
-            limited = True
-        d_alpha, lj = _clip_norm(alpha - s.Omega_dot, self.Js_eff * dt)
-        alpha = s.Omega_dot + d_alpha
-        alpha, la = _clip_norm(alpha, self.As_eff)
-        wa = float(np.abs(G @ alpha).max())
-        if wa > self.Aw_eff:
-            alpha = alpha * (self.Aw_eff / wa)
-            la = True
-        Om = s.Omega + alpha * dt
-        # last resort (the braking curve above keeps inside): never faster than the limit in
-        # force, nor than now if above it (coming down is the braking curve's, not a step)
-        om_new, ws = float(np.linalg.norm(Om)), float(np.abs(G @ Om).max())
-        om_cap = max(self.Vs_eff, float(np.linalg.norm(s.Omega)))
-        ws_cap = max(self.Ws_eff, float(np.abs(G @ s.Omega).max()))
-        scale = min(1.0, om_cap / max(om_new, 1e-300), ws_cap / max(ws, 1e-300))
-        if scale < 1.0:
-            Om = Om * scale
-            alpha = (Om - s.Omega) / dt
+    def _step(self, c: np.ndarray) -> tuple[bool, bool]:
+        """One tick of the drives towards the setpoint c (p, v, a, Omega, Omega_dot in W:
+        ``drive_tick.SETPOINT_SIZE``), within the limits in force: gantry per axis through
+        ``workspace.follow_axis`` (a reachable command passes through exactly), the sphere
+        as a vector (jerk, acceleration, wheel acceleration, then its speed on a braking
+        curve; the direction of a change kept). Returns (gantry limited, sphere limited)."""
+        s, L = self.s, self.lim
+        lim_g, lim_s, clamps, clamped = drive_tick(
+            s.p, s.v, s.a, s.q, s.Omega, s.Omega_dot, c, L.P, L.V, L.A, L.J, self.P_eff, self.V_eff, self.A_eff,
+            self.J_eff, L.s_lim, self.s_eff, L.G, L.kp, L.kv, self.dt)
+        if clamps:
+            self.counters["position_clamps"] += clamps
+        if clamped:
             self.counters["sphere_speed_clamps"] += 1
-            limited = True
-        s.Omega_dot, s.Omega = alpha, Om
-        s.q = integrate_attitude(s.q, Om, dt)
-        return limited or lj or la or bool(np.abs(alpha - Omd_c).max() > 1e-9 * max(1.0, np.abs(Omd_c).max()))
+        return lim_g, lim_s
 
     def _actuator(self, flags: int, src_seq: int, src_stamp: int, wall_ns: int) -> ActuatorCommand:
         s, G = self.s, self.lim.G
@@ -378,16 +269,18 @@ class DriveController:
         # arithmetic of following it could overflow)
         for name, x in (("p", cmd.p), ("v", cmd.v), ("a", cmd.a), ("Omega", cmd.Omega),
                         ("Omega_dot", cmd.Omega_dot), ("wheels", cmd.wheels)):
-            if max((abs(c) for c in x), default=0.0) > MAX_MAGNITUDE:
-                return f"{name} {max(abs(c) for c in x):.3g} beyond any machine (> {MAX_MAGNITUDE:g})"
+            m = max(map(abs, x), default=0.0)
+            if not m <= MAX_MAGNITUDE:  # (not finite either: a command handed over in-process)
+                return f"{name} {m:.3g} beyond any machine (> {MAX_MAGNITUDE:g})"
         if cmd.horizon_step_s > 0.0:
             span = HORIZON_NODES * cmd.horizon_step_s
             if not (0.5 * self.dt <= cmd.horizon_step_s <= 1.0):
                 return f"horizon step {cmd.horizon_step_s:.3g} s outside [{0.5 * self.dt:.3g}, 1] s"
             if not (cmd.t_s - span <= cmd.horizon_t0_s <= cmd.t_s + 1e-9):
                 return f"horizon starts at {cmd.horizon_t0_s:.6g} s, not within {span:.3g} s before the command"
-            if max(abs(c) for c in cmd.horizon) > MAX_MAGNITUDE:
-                return f"horizon value {max(abs(c) for c in cmd.horizon):.3g} beyond any machine"
+            m = max(map(abs, cmd.horizon), default=0.0)
+            if not m <= MAX_MAGNITUDE:
+                return f"horizon value {m:.3g} beyond any machine"
         return None
 
     def on_payload(self, payload: bytes, now: float, wall_ns: int) -> ActuatorCommand | None:
@@ -431,9 +324,8 @@ class DriveController:
         self._take_plan(cmd)
         if self.played_until is not None:
             self._ride_over(now, "commands back")
-        self._ease_into_limits()
-        lim_g = self._gantry(cmd.p, cmd.v, cmd.a)
-        lim_s = self._sphere(np.asarray(cmd.Omega, float), np.asarray(cmd.Omega_dot, float))
+        self._c[:] = (*cmd.p, *cmd.v, *cmd.a, *cmd.Omega, *cmd.Omega_dot)
+        lim_g, lim_s = self._step(self._c)
         self.t_s = self._t_followed = cmd.t_s
         if self.holding and self.hold_event:
             self.events.append(f"commands back after braking and holding for "
@@ -506,9 +398,7 @@ class DriveController:
         if self.played_until is None:
             self.ride_since = now
             self.counters["ride_throughs"] += 1
-        self._ease_into_limits()
-        lim_g = self._gantry(sp[0:3], sp[3:6], sp[6:9])
-        lim_s = self._sphere(sp[9:12], sp[12:15])
+        lim_g, lim_s = self._step(sp[:SETPOINT_SIZE])
         self.t_s = self.played_until = t
         self.ride_ticks += 1
         self.counters["ride_through_ticks"] += 1
@@ -564,9 +454,9 @@ class DriveController:
                 quiet = self.ride_through_s if self.ride_through_s > 0 else self.cfg.stages.command_timeout_ms * 1e-3
                 why = "e-stop" if self.estop else f"no valid motion command for {quiet * 1e3:.0f} ms"
                 self.events.append(f"{why}: braking to rest and holding")
-        self._ease_into_limits()
-        self._gantry(self.s.p.copy(), np.zeros(3), np.zeros(3))
-        self._sphere(np.zeros(3), np.zeros(3))
+        self._c[:] = 0.0
+        self._c[0:3] = self.s.p  # stay where the gantry is, at rest
+        self._step(self._c)
         for x in (self.s.v, self.s.a, self.s.Omega, self.s.Omega_dot):
             x[np.abs(x) < 1e-12] = 0.0
         self.t_s += self.dt
