@@ -316,8 +316,10 @@ class StagesConfig(_Model):
     status_hz: float = Field(default=2.0, gt=0, le=50)
     #: Process priority of the stages (Unix nice; negative needs the privilege to raise it).
     nice: int = Field(default=-10, ge=-20, le=19)
-    #: SCHED_RR priority of the control stages (0: normal scheduling). Needs the privilege.
-    realtime_priority: int = Field(default=0, ge=0, le=99)
+    #: SCHED_RR priority of the control path (cueing and kinematics, or the fused control
+    #: process; 0: normal scheduling at ``nice``). Needs the privilege (CAP_SYS_NICE or an
+    #: rtprio limit); without it the stage says so once and runs at ``nice``.
+    realtime_priority: int = Field(default=10, ge=0, le=99)
     #: ``run``: cueing and the drive side as two processes (split: the drive side's
     #: watchdog brakes when cueing stalls or dies; the drive side may be on its own host)
     #: or one (fused: no zenoh hop between them, but one stall or crash stops both).

@@ -8,8 +8,10 @@ p50, p99, p99.9 and max. At the drives (this process's subscriber to the actuato
 ``holds`` (runs of HELD commands: the drives braked), ``held_commands``,
 ``ride_through_commands`` (played out of a horizon) and ``gaps_over_20ms`` (20 ms or more
 between two actuator commands). zenoh_hop_us: half the round trip of a ping through a pong
-process, measured alongside. ``--load``: the same again beside one CPU hog per core at
-normal priority.
+process, measured alongside. to_drive_stage_us: from the vehicle state's stamp to the
+drive side's stamp on the first command from it (the same clock, one machine): the control
+path without the last hop to this process and without this process's own delays.
+``--load``: the same again beside one CPU hog per core at normal priority.
 """
 
 from __future__ import annotations
@@ -65,9 +67,18 @@ def at_the_drives(arrivals: list[tuple[int, int, int, int]]) -> dict[str, int]:
     return {"holds": holds, "held_commands": held, "ride_through_commands": ridden, "gaps_over_20ms": gaps}
 
 
+def _normal_priority() -> None:
+    """In a child process: normal scheduling at nice 0, whatever this process runs at (a
+    policy such as SCHED_RR is inherited across fork)."""
+    if hasattr(os, "sched_setscheduler"):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    os.setpriority(os.PRIO_PROCESS, 0, 0)
+
+
 def cpu_hogs(n: int | None = None) -> list[subprocess.Popen]:
     """One busy process per core, at normal priority: the load of ``--load``."""
-    return [subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL)
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"], stdin=subprocess.DEVNULL,
+                             preexec_fn=_normal_priority)
             for _ in range(n or os.cpu_count() or 1)]
 
 
@@ -141,6 +152,8 @@ def measure_pipeline(cfg: PlatformConfig, duration_s: float = 30.0, rate_hz: flo
     received = [0]
     computed = [0]  # commands computed from our vehicle states (not the drives' own holds)
     hops: list[float] = []
+    in_stage: list[float] = []  # vehicle state stamp -> the drive side's stamp on its command [us]
+    last_src = [-1]
     lock = threading.Lock()
     try:
         with open_session(cfg.zenoh, listen=[eps[-1]], connect=eps[:-1]) as s:
@@ -153,6 +166,9 @@ def measure_pipeline(cfg: PlatformConfig, duration_s: float = 30.0, rate_hz: flo
                 with lock:
                     received[0] += 1
                     arrivals.append((now, a.source_seq, a.header.seq, a.flags))
+                    if a.source_seq != last_src[0] and a.source_stamp_ns > 0 and not a.flags & F_HELD:
+                        last_src[0] = a.source_seq  # the first command from each vehicle state
+                        in_stage.append((a.header.stamp_ns - a.source_stamp_ns) / 1000.0)
                     if not a.flags & F_HELD and a.source_stamp_ns > 0:
                         computed[0] += 1
 
@@ -184,6 +200,7 @@ def measure_pipeline(cfg: PlatformConfig, duration_s: float = 30.0, rate_hz: flo
             time.sleep(0.5)
             with lock:
                 arrivals.clear()
+                in_stage.clear()
                 received[0] = 0
             c0 = dict(cueing_status.get("counters", {}))
             # the measured run: a vehicle gently manoeuvring at rate_hz, a ping every 10 ms
@@ -234,6 +251,7 @@ def measure_pipeline(cfg: PlatformConfig, duration_s: float = 30.0, rate_hz: flo
     hop = _percentiles(hops)
     return {
         "e2e_latency_us": e2e,
+        "to_drive_stage_us": _percentiles(in_stage),
         "sent": sent,
         "received": int(vehicle_received),
         "vehicle_states_with_a_command": len(lat),

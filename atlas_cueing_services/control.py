@@ -1,5 +1,5 @@
 """The fused control process: the cueing stage and the drive side (kinematics) in one
-process, the default of ``atlas-cueing run`` (``stages.control_process: fused``).
+process (``stages.control_process: fused``; the default is ``split``, two processes).
 
 Each motion command goes from cueing's tick straight to the drive controller, in the same
 thread, before it is published: no zenoh hop and no second process to be scheduled

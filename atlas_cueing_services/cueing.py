@@ -1,9 +1,9 @@
 """The cueing stage: a thin adapter around ``atlas_cueing.runtime.CueingController``.
 
-It owns the zenoh session and the timing: vehicle states arrive on zenoh's thread and go
-to the controller (a tick runs right there when the controller says one may, saving a
-thread hand-off of latency); a loop sleeps to the controller's deadline and runs the tick
-that no input brought early. A config change is designed in a worker thread
+It owns the zenoh session and the timing: vehicle states arrive on a thread of their own
+(the newest first when behind) and go to the controller (a tick runs right there when the
+controller says one may, saving a thread hand-off of latency); a loop sleeps to the
+controller's deadline and runs the tick that no input brought early. A config change is designed in a worker thread
 (``prepare``, 150-450 ms of filter design) and swapped in under the lock between two
 ticks (``apply``, microseconds): a live retune never stalls the control path.
 """
@@ -26,14 +26,18 @@ from atlas_cueing.engine import CueingEngine
 from atlas_cueing.messages import MotionCommand
 from atlas_cueing.runtime import CueingController
 
-from .stage import Stage, sleep_until
+from .stage import Stage, background_thread_priority, sleep_until
 from .zsession import binary_publisher
 
 STATE_QUERY_TIMEOUT_S = 0.5
+#: Vehicle states waiting to be taken, at most (16 ms at 1 kHz): behind by more, the oldest
+#: are dropped (``Stage.subscribe_latest``).
+VEHICLE_STATE_RING = 16
 
 
 class CueingStage(Stage):
     name = "cueing"
+    realtime = True
 
     def __init__(self, *args, **kw) -> None:
         super().__init__(*args, **kw)
@@ -50,13 +54,14 @@ class CueingStage(Stage):
         super().open(session)
         assert self.session is not None
         self.pub = binary_publisher(self.session, self.pid, keys.MOTION_COMMAND)
-        self.sub = self.session.declare_subscriber(keys.key(self.pid, keys.VEHICLE_STATE), self._on_sample)
+        self.sub = self.subscribe_latest(keys.key(self.pid, keys.VEHICLE_STATE), self._on_sample,
+                                         VEHICLE_STATE_RING, "vehicle-state")
         threading.Thread(target=self._retune_worker, name="retune", daemon=True).start()
 
     # -- input -------------------------------------------------------------------------------
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        """Runs on zenoh's thread."""
+        """Runs on the vehicle-state thread."""
         payload = sample.payload.to_bytes()
         with self.lock:
             now = time.monotonic()
@@ -104,6 +109,7 @@ class CueingStage(Stage):
                     break
             if cfg is None:
                 continue
+            background_thread_priority(cfg.stages.nice)  # a design is not control-path work
             try:
                 prepared = CueingController.prepare(cfg)
             except ValueError as err:

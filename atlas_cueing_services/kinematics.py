@@ -1,7 +1,7 @@
 """The kinematics stage (the drive side): a thin adapter around
 ``atlas_cueing.runtime.DriveController``.
 
-Motion commands go to the controller as they arrive (on zenoh's thread: no extra tick of
+Motion commands go to the controller as they arrive (on a thread of their own, the newest when behind: no extra tick of
 delay) and the actuator command it returns is published; a loop wakes when the
 controller's watchdog wants to (braking and holding at the control rate when commands
 stop or under e-stop). The state the drives hold is served on
@@ -35,6 +35,9 @@ from .zsession import binary_publisher
 #: How often the drive state is written for a restart [s] (rename, no fsync: a killed
 #: process loses nothing the kernel has; a power cut restarts the machine from home).
 STATE_FILE_PERIOD_S = 0.05
+#: Motion commands waiting to be followed, at most (8 ms at 1 kHz): behind by more, the
+#: oldest are dropped (``Stage.subscribe_latest``) and the drives ride through the gap.
+MOTION_COMMAND_RING = 8
 
 
 def load_drive_state(path: Path, cfg: PlatformConfig) -> DriveState | None:
@@ -54,6 +57,7 @@ def load_drive_state(path: Path, cfg: PlatformConfig) -> DriveState | None:
 
 class KinematicsStage(Stage):
     name = "kinematics"
+    realtime = True
 
     def __init__(self, *args, state_dir: Path | None = None, network_commands: bool = True, **kw) -> None:
         """``network_commands``: follow motion commands from the network (a cueing stage of
@@ -75,7 +79,8 @@ class KinematicsStage(Stage):
         assert self.session is not None
         self.pub = binary_publisher(self.session, self.pid, keys.ACTUATOR_COMMAND)
         if self.network_commands:
-            self.sub = self.session.declare_subscriber(keys.key(self.pid, keys.MOTION_COMMAND), self.on_command)
+            self.sub = self.subscribe_latest(keys.key(self.pid, keys.MOTION_COMMAND), self.on_command,
+                                             MOTION_COMMAND_RING, "motion-command")
         self.queryable = self.session.declare_queryable(keys.key(self.pid, keys.PLATFORM_STATE), self.on_query)
 
     # -- live config, e-stop, state queries ----------------------------------------------------

@@ -276,7 +276,7 @@ class Supervisor:
         # (a peer links to the stages directly): it runs at the stages' priority.
         from .stage import raise_priority
 
-        raise_priority(self.cfg.stages.nice, log, self.cfg.stages.realtime_priority)
+        raise_priority(self.cfg.stages.nice, log)  # not the control path: no real-time priority
         try:
             for st in self.children.values():  # in start order, a beat apart
                 st.start()

@@ -44,6 +44,8 @@ class Stage:
     name = "stage"
     #: Takes its config and e-stop state from the api stage (all but the api itself).
     follows_api = True
+    #: On the control path: runs at ``stages.realtime_priority`` (SCHED_RR) when it may.
+    realtime = False
 
     def __init__(self, cfg: PlatformConfig, listen: list[str] | None = None, connect: list[str] | None = None,
                  config_revision: int = 0) -> None:
@@ -70,6 +72,7 @@ class Stage:
         self.cfg_lock = threading.RLock()
         self.applying_live = False  # becomes True once the stage runs: later configs apply live
         self._own_session = True
+        self.control_threads: list[int] = []  # native ids of the stream threads (real-time priority)
 
     def open(self, session: zenoh.Session | None = None) -> None:
         """The I/O: the session (its own, or one it shares with another stage of the same
@@ -87,6 +90,34 @@ class Stage:
             self.fetch_live_config()
             if self.config_revision == 0:  # no api yet: keep asking in the background
                 threading.Thread(target=self._keep_asking, daemon=True).start()
+
+    def subscribe_latest(self, key: str, handle, capacity: int, name: str) -> zenoh.Subscriber:
+        """A subscriber for a control stream: samples wait in a ring of ``capacity`` (the
+        oldest dropped when it is full) for a thread of its own that hands them to
+        ``handle`` in order. A process that falls behind (a stall, a loaded machine) then
+        takes the newest samples, counted as gaps in the stream, instead of working off a
+        backlog that grows without bound (zenoh's own queue for a callback is unbounded:
+        seconds of latency were measured behind it). E-stop and config keep callbacks:
+        none of theirs may be dropped."""
+        assert self.session is not None
+        sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+
+        def loop() -> None:
+            while True:
+                try:
+                    sample = sub.recv()
+                except zenoh.ZError:
+                    return  # the subscriber or the session is closed
+                try:
+                    handle(sample)
+                except Exception as err:  # a bug must not end the stream: count, log, go on
+                    self.error("handler_error", f"{type(err).__name__}: {err}")
+
+        t = threading.Thread(target=loop, name=name, daemon=True)
+        t.start()  # returns once the thread runs: its native id is known
+        if t.native_id is not None:
+            self.control_threads.append(t.native_id)
+        return sub
 
     # -- live configuration and e-stop, from the api stage -------------------------------------
 
@@ -246,7 +277,8 @@ class Stage:
     def begin(self) -> None:
         """Between :meth:`open` and :meth:`run`: priority, the collector, live configs
         from now on, and the liveliness token (alive means ready)."""
-        raise_priority(self.cfg.stages.nice, self.log, self.cfg.stages.realtime_priority)
+        raise_priority(self.cfg.stages.nice, self.log, self.cfg.stages.realtime_priority if self.realtime else 0,
+                       self.control_threads)
         self.log.info("started (platform %s, pid %d)", self.pid, os.getpid())
         quiet_collector()
         with self.cfg_lock:
@@ -289,25 +321,73 @@ def quiet_collector() -> None:
     gc.set_threshold(50_000, 50, 100)
 
 
-def raise_priority(nice: int, log: logging.Logger, realtime: int = 0) -> None:
-    """Run the control path ahead of batch work on the same machine (needs the right to;
-    without it the stage runs at normal priority and says so).
+#: zenoh's runtime threads (receive, transmit, network, accept), by the name Linux shows.
+ZENOH_THREADS = ("rx-", "tx-", "net-", "acc-", "app-")
 
-    ``realtime`` > 0: SCHED_RR at that priority for every thread of the process (zenoh's
-    own included: Linux schedules threads one by one). The stages sleep between ticks, so
-    this only decides who runs first when a message arrives.
+
+def raise_priority(nice: int, log: logging.Logger, realtime: int = 0, control_threads: list[int] | None = None) -> None:
+    """Run the control path ahead of batch work on the same machine (needs the right to;
+    without it the stage runs at normal priority and says so, once).
+
+    ``nice`` < 0: that nice value for every thread of the process (Linux keeps one per
+    thread; threads started later inherit it). ``realtime`` > 0: SCHED_RR at that priority
+    for the control path's threads only (threads they start inherit it): the calling
+    thread, ``control_threads`` (native ids) and zenoh's runtime threads. Not for the
+    rest: a thread pool that spins (OpenBLAS's, in a filter design) at real-time priority
+    starves the thread holding the GIL, and the control path waits behind it (measured:
+    braking drives during live retunes).
+
+    A process started from such a thread inherits SCHED_RR: the control stages start none
+    (the bench starts its CPU hogs at normal priority explicitly).
+
+    The stages sleep between ticks, so this only decides who runs first when a message
+    arrives: measured here beside a CPU hog per core, a 1 ms sleep woke p99.9 839 us late
+    at nice -10 and 165 us late under SCHED_RR.
     """
     if nice < 0:
         try:
-            os.setpriority(os.PRIO_PROCESS, 0, nice)
+            for tid in _threads():
+                try:
+                    os.setpriority(os.PRIO_PROCESS, tid, nice)
+                except ProcessLookupError:  # a thread that has ended since
+                    pass
         except OSError as err:
             log.info("could not raise priority to nice %d (%s): running at normal priority", nice, err.strerror)
     if realtime > 0 and hasattr(os, "sched_setscheduler"):
+        policy = os.SCHED_RR
+        tids = {threading.get_native_id(), *(control_threads or [])}
+        tids |= {t for t in _threads() if _thread_name(t).startswith(ZENOH_THREADS)}
         try:
-            for tid in os.listdir("/proc/self/task"):
-                os.sched_setscheduler(int(tid), os.SCHED_RR, os.sched_param(realtime))
+            for tid in sorted(tids):
+                try:
+                    os.sched_setscheduler(tid, policy, os.sched_param(realtime))
+                except ProcessLookupError:
+                    pass
         except OSError as err:
-            log.info("could not get SCHED_RR priority %d (%s): normal scheduling", realtime, err.strerror)
+            log.info("could not get SCHED_RR priority %d (%s): normal scheduling at nice %d", realtime,
+                     err.strerror, nice)
+
+
+def _thread_name(tid: int) -> str:
+    try:
+        with open(f"/proc/self/task/{tid}/comm") as f:
+            return f.read().strip()
+    except OSError:
+        return ""
+
+
+def background_thread_priority(nice: int) -> None:
+    """The calling thread back to normal scheduling at ``nice`` (slow work such as a
+    filter design must not run at the control path's real-time priority)."""
+    if hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)  # Linux: this thread
+    except OSError:
+        pass
 
 
 def sleep_until(deadline: float, stop: threading.Event) -> None:
@@ -317,3 +397,11 @@ def sleep_until(deadline: float, stop: threading.Event) -> None:
     left = deadline - time.monotonic()
     if left > 0 and not stop.is_set():
         time.sleep(left)
+
+
+def _threads() -> list[int]:
+    """The ids of this process's threads (just this one where /proc is not there)."""
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]
