@@ -6,6 +6,8 @@ VENV   ?= .venv
 BIN    := $(VENV)/bin
 # Empty: the embedded default, kept (and changed over the API) in the state directory.
 CONFIG ?=
+# Small matrices only: no BLAS thread pool (its spinning threads steal the other core).
+export OPENBLAS_NUM_THREADS ?= 1
 
 .PHONY: run test test-fast lint bench clean vendor-web docs-screenshots docker docker-base docker-up docker-down \
         docker-smoke
