@@ -20,6 +20,8 @@ import argparse
 import math
 import os
 import random
+import shutil
+import signal
 import subprocess
 import sys
 import tempfile
@@ -93,7 +95,6 @@ def pong_main(argv: list[str]) -> int:
 
     cfg = load_config(a.config)
     stop = threading.Event()
-    import signal
 
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     with open_session(cfg.zenoh, listen=[a.listen], connect=a.connect) as s:
@@ -110,6 +111,9 @@ def bench_pipeline(cfg: PlatformConfig, duration_s: float = 30.0, load: bool = F
     other arrangement too, for comparison."""
     modes = ["fused", "split"] if control_process == "both" else [control_process or cfg.stages.control_process]
     out: dict = {}
+    if threading.current_thread() is threading.main_thread():
+        # a SIGTERM ends the bench through its clean-up: no stage process or hog left behind
+        signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     for i, mode in enumerate(modes):
         quiet = measure_pipeline(cfg, duration_s, control_process=mode)
         block = {**quiet, "control_process": mode}
@@ -232,6 +236,7 @@ def measure_pipeline(cfg: PlatformConfig, duration_s: float = 30.0, rate_hz: flo
                 p.wait(timeout=5)
             except subprocess.TimeoutExpired:
                 p.kill()
+        shutil.rmtree(tmp, ignore_errors=True)
     sent = seq - start_seq
     # Each state's latency: to the first actuator command computed after it was pushed, the
     # first to arrive whose source_seq >= its seq (two states can meet in one tick).

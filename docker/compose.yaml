@@ -35,6 +35,9 @@ services:
 
   kinematics:
     <<: *stage
+    # the control path's threads at SCHED_RR (stages.realtime_priority) and nice -10; without
+    # the capability the stage says so once and runs at normal priority
+    cap_add: [SYS_NICE]
     command: ["serve", "kinematics", "--config", "/etc/atlas-cueing/platform.yaml",
               "--state-dir", "/var/lib/atlas-cueing", "--zenoh-listen", "tcp/127.0.0.1:0"]
     healthcheck: &status-check
@@ -49,6 +52,9 @@ services:
 
   cueing:
     <<: *stage
+    # the control path's threads at SCHED_RR (stages.realtime_priority) and nice -10; without
+    # the capability the stage says so once and runs at normal priority
+    cap_add: [SYS_NICE]
     command: ["serve", "cueing", "--config", "/etc/atlas-cueing/platform.yaml",
               "--state-dir", "/var/lib/atlas-cueing", "--zenoh-listen", "tcp/127.0.0.1:0"]
     healthcheck: *status-check
