@@ -72,5 +72,7 @@ class ControlProcess:
             self.cue.close()
             self.kin.close()
             session.close()
+            self.cue.join_streams()
+            self.kin.join_streams()
             log.info("stopped")
         return 0

@@ -73,6 +73,7 @@ class Stage:
         self.applying_live = False  # becomes True once the stage runs: later configs apply live
         self._own_session = True
         self.control_threads: list[int] = []  # native ids of the stream threads (real-time priority)
+        self.stream_threads: list[threading.Thread] = []
 
     def open(self, session: zenoh.Session | None = None) -> None:
         """The I/O: the session (its own, or one it shares with another stage of the same
@@ -85,11 +86,16 @@ class Stage:
                                                          encoding=zenoh.Encoding.APPLICATION_JSON)
         if self.follows_api:
             self.config_sub = self.session.declare_subscriber(keys.config(self.pid, "*"), self._on_config_sample)
-            self.safety_sub = self.session.declare_subscriber(keys.key(self.pid, keys.ESTOP),
-                                                              self._on_safety_sample)
+            self.safety_sub = self.subscribe_every(keys.key(self.pid, keys.ESTOP), self._on_safety_sample, "estop")
             self.fetch_live_config()
             if self.config_revision == 0:  # no api yet: keep asking in the background
                 threading.Thread(target=self._keep_asking, daemon=True).start()
+
+    def subscribe_every(self, key: str, handle, name: str) -> zenoh.Subscriber:
+        """A subscriber whose every sample is handled, in order, on a thread of its own that
+        runs at the control path's priority (the e-stop: a callback's thread would run at
+        normal scheduling, behind the real-time stream threads)."""
+        return self._subscribe_thread(key, handle, zenoh.handlers.FifoChannel(EVERY_CAPACITY), name)
 
     def subscribe_latest(self, key: str, handle, capacity: int, name: str) -> zenoh.Subscriber:
         """A subscriber for a control stream: samples wait in a ring of ``capacity`` (the
@@ -99,8 +105,11 @@ class Stage:
         backlog that grows without bound (zenoh's own queue for a callback is unbounded:
         seconds of latency were measured behind it). E-stop and config keep callbacks:
         none of theirs may be dropped."""
+        return self._subscribe_thread(key, handle, zenoh.handlers.RingChannel(capacity), name)
+
+    def _subscribe_thread(self, key: str, handle, channel, name: str) -> zenoh.Subscriber:
         assert self.session is not None
-        sub = self.session.declare_subscriber(key, zenoh.handlers.RingChannel(capacity))
+        sub = self.session.declare_subscriber(key, channel)
 
         def loop() -> None:
             while True:
@@ -115,9 +124,16 @@ class Stage:
 
         t = threading.Thread(target=loop, name=name, daemon=True)
         t.start()  # returns once the thread runs: its native id is known
+        self.stream_threads.append(t)
         if t.native_id is not None:
             self.control_threads.append(t.native_id)
         return sub
+
+    def join_streams(self, timeout_s: float = 1.0) -> None:
+        """After the session is closed: let the stream threads see it and end (a daemon
+        thread still inside zenoh at interpreter exit aborts the process)."""
+        for t in self.stream_threads:
+            t.join(timeout_s)
 
     # -- live configuration and e-stop, from the api stage -------------------------------------
 
@@ -271,6 +287,7 @@ class Stage:
                 self.token = None
             if self.session is not None and self._own_session:
                 self.session.close()
+                self.join_streams()
         except zenoh.ZError:  # pragma: no cover
             pass
 
@@ -294,8 +311,8 @@ class Stage:
             self.close()
             raise
         stop_on_signals(self.stop_event, self.log)
-        self.begin()
         try:
+            self.begin()
             self.run()
         finally:
             self.close()
@@ -320,6 +337,10 @@ def quiet_collector() -> None:
     gc.freeze()
     gc.set_threshold(50_000, 50, 100)
 
+
+#: Samples a ``subscribe_every`` subscriber holds before the publisher waits (e-stop
+#: messages are rare: this is never reached in use).
+EVERY_CAPACITY = 256
 
 #: zenoh's runtime threads (receive, transmit, network, accept), by the name Linux shows.
 ZENOH_THREADS = ("rx-", "tx-", "net-", "acc-", "app-")

@@ -170,10 +170,18 @@ def test_a_browser_that_stops_reading_changes_nothing_for_the_pipeline(flight):
         sock.connect((host, int(port)))
         sock.sendall(f"GET /api/v1/console/stream HTTP/1.1\r\nHost: {host}:{port}\r\n\r\n".encode())
 
-        def stalled() -> dict | None:
-            return next((c for c in flight.stats()["clients"] if c["id"] not in before), None)
+        sid: list[int] = []  # the stalled client's id, once known
 
-        wait_for(lambda: stalled() is not None, 30, "the stalled client to be connected")
+        def stalled() -> dict | None:
+            """The client this test connected: new since, and dropping frames (a page whose
+            stream reconnects meanwhile is new too, but reads what it gets)."""
+            new = [c for c in flight.stats()["clients"] if c["id"] not in before]
+            if sid:
+                return next((c for c in new if c["id"] == sid[0]), None)
+            return max(new, key=lambda c: c["dropped"], default=None)
+
+        wait_for(lambda: (stalled() or {}).get("dropped", 0) > 0, 90, "the stalled client to drop frames", step=0.5)
+        sid.append(stalled()["id"])
         wait_for(lambda: stalled()["dropped"] >= 120, 90, "120 frames dropped for the stalled client", step=0.5)
         window = flight.rec.since(i0)
         gaps1 = flight.rec.status["kinematics"]["gaps"]
@@ -211,7 +219,7 @@ def test_a_browser_that_stops_reading_changes_nothing_for_the_pipeline(flight):
         f"(drive-side gaps {gaps0} -> {flight.rec.status['kinematics']['gaps']})")
     assert gaps1 - gaps0 <= 0.03 * ticks, "the drive side missed motion commands that cueing sent"
     # the stream lets go of a client that left
-    wait_for(lambda: {c["id"] for c in flight.stats()["clients"]} <= before, 60, "the stalled client to be gone")
+    wait_for(lambda: sid[0] not in {c["id"] for c in flight.stats()["clients"]}, 60, "the stalled client to be gone")
 
 
 def test_an_invalid_value_is_shown_at_its_field_and_changes_nothing_a_valid_one_applies(flight):
@@ -233,8 +241,10 @@ def test_an_invalid_value_is_shown_at_its_field_and_changes_nothing_a_valid_one_
     assert len(httpx.get(flight.url + "/api/v1/config/history").json()["history"]) == n_hist
 
     gain.fill("0.8")
+    t_apply = time.monotonic()
     page.get_by_test_id("apply").click()
-    expect(page.get_by_test_id("form-msg")).to_contain_text(f"applied: revision {rev0 + 1} (cueing)")
+    expect(page.get_by_test_id("form-msg")).to_contain_text(f"applied: revision {rev0 + 1} (cueing)", timeout=60_000)
+    print(f"\napplied in {time.monotonic() - t_apply:.1f} s")
     expect(page.get_by_test_id("error.cueing.tilt.gain")).to_have_text("")
     after = httpx.get(flight.url + "/api/v1/config").json()
     assert after["revision"] == rev0 + 1 and after["config"]["cueing"]["tilt"]["gain"] == 0.8

@@ -237,6 +237,9 @@ class DriveController:
         as a vector (jerk, acceleration, wheel acceleration, then its speed on a braking
         curve; the direction of a change kept). Returns (gantry limited, sphere limited)."""
         s, L = self.s, self.lim
+        # the compiled tick trusts its arrays (no bounds checks): 15 contiguous float64 values
+        if c.shape != (SETPOINT_SIZE,) or c.dtype != np.float64 or not c.flags.c_contiguous:
+            raise ValueError(f"a drive setpoint is {SETPOINT_SIZE} contiguous float64 values, got {c.shape} {c.dtype}")
         lim_g, lim_s, clamps, clamped = drive_tick(
             s.p, s.v, s.a, s.q, s.Omega, s.Omega_dot, c, L.P, L.V, L.A, L.J, self.P_eff, self.V_eff, self.A_eff,
             self.J_eff, L.s_lim, self.s_eff, L.G, L.kp, L.kv, self.dt)
