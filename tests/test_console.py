@@ -84,8 +84,12 @@ def flight(tmp_path_factory):
     reason = why_no_browser()
     if reason:
         pytest.skip(reason)
-    from playwright.sync_api import sync_playwright
+    from playwright.sync_api import expect, sync_playwright
 
+    # Deadlines, not rates: the browser renders in software on the same two cores as the
+    # control path, which runs ahead of it (SCHED_RR and nice -10); its page can take
+    # seconds to answer a click (an apply took 6.7 s here), which is no defect of the page.
+    expect.set_options(timeout=30_000)
     tmp = tmp_path_factory.mktemp("console")
     pid = f"c{random.getrandbits(24):06x}"
     with pytest.MonkeyPatch.context() as mp:
@@ -243,7 +247,7 @@ def test_an_invalid_value_is_shown_at_its_field_and_changes_nothing_a_valid_one_
     gain.fill("0.8")
     t_apply = time.monotonic()
     page.get_by_test_id("apply").click()
-    expect(page.get_by_test_id("form-msg")).to_contain_text(f"applied: revision {rev0 + 1} (cueing)", timeout=60_000)
+    expect(page.get_by_test_id("form-msg")).to_contain_text(f"applied: revision {rev0 + 1} (cueing)")
     print(f"\napplied in {time.monotonic() - t_apply:.1f} s")
     expect(page.get_by_test_id("error.cueing.tilt.gain")).to_have_text("")
     after = httpx.get(flight.url + "/api/v1/config").json()
