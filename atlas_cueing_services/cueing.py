@@ -30,9 +30,9 @@ from .stage import Stage, background_thread_priority, sleep_until
 from .zsession import binary_publisher
 
 STATE_QUERY_TIMEOUT_S = 0.5
-#: Vehicle states waiting to be taken, at most (16 ms at 1 kHz): behind by more, the oldest
+#: Vehicle states waiting to be taken, at most (0.26 s at 1 kHz): behind by more, the oldest
 #: are dropped (``Stage.subscribe_latest``).
-VEHICLE_STATE_RING = 16
+VEHICLE_STATE_RING = 256
 
 
 class CueingStage(Stage):

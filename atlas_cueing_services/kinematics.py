@@ -35,9 +35,9 @@ from .zsession import binary_publisher
 #: How often the drive state is written for a restart [s] (rename, no fsync: a killed
 #: process loses nothing the kernel has; a power cut restarts the machine from home).
 STATE_FILE_PERIOD_S = 0.05
-#: Motion commands waiting to be followed, at most (8 ms at 1 kHz): behind by more, the
+#: Motion commands waiting to be followed, at most (64 ms at 1 kHz): behind by more, the
 #: oldest are dropped (``Stage.subscribe_latest``) and the drives ride through the gap.
-MOTION_COMMAND_RING = 8
+MOTION_COMMAND_RING = 64
 
 
 def load_drive_state(path: Path, cfg: PlatformConfig) -> DriveState | None:
