@@ -72,8 +72,7 @@ class Stage:
         self.cfg_lock = threading.RLock()
         self.applying_live = False  # becomes True once the stage runs: later configs apply live
         self._own_session = True
-        self.control_threads: list[int] = []  # native ids of the stream threads (real-time priority)
-        self.stream_threads: list[threading.Thread] = []
+        self.stream_threads: list[threading.Thread] = []  # on the control path (real-time priority)
 
     def open(self, session: zenoh.Session | None = None) -> None:
         """The I/O: the session (its own, or one it shares with another stage of the same
@@ -103,8 +102,8 @@ class Stage:
         ``handle`` in order. A process that falls behind (a stall, a loaded machine) then
         takes the newest samples, counted as gaps in the stream, instead of working off a
         backlog that grows without bound (zenoh's own queue for a callback is unbounded:
-        seconds of latency were measured behind it). E-stop and config keep callbacks:
-        none of theirs may be dropped."""
+        seconds of latency were measured behind it). Never for the e-stop
+        (:meth:`subscribe_every`) or config (a callback): none of theirs may be dropped."""
         return self._subscribe_thread(key, handle, zenoh.handlers.RingChannel(capacity), name)
 
     def _subscribe_thread(self, key: str, handle, channel, name: str) -> zenoh.Subscriber:
@@ -125,8 +124,6 @@ class Stage:
         t = threading.Thread(target=loop, name=name, daemon=True)
         t.start()  # returns once the thread runs: its native id is known
         self.stream_threads.append(t)
-        if t.native_id is not None:
-            self.control_threads.append(t.native_id)
         return sub
 
     def join_streams(self, timeout_s: float = 1.0) -> None:
@@ -295,7 +292,7 @@ class Stage:
         """Between :meth:`open` and :meth:`run`: priority, the collector, live configs
         from now on, and the liveliness token (alive means ready)."""
         raise_priority(self.cfg.stages.nice, self.log, self.cfg.stages.realtime_priority if self.realtime else 0,
-                       self.control_threads)
+                       [t.native_id for t in self.stream_threads if t.native_id is not None])
         self.log.info("started (platform %s, pid %d)", self.pid, os.getpid())
         quiet_collector()
         with self.cfg_lock:
@@ -375,13 +372,12 @@ def raise_priority(nice: int, log: logging.Logger, realtime: int = 0, control_th
         except OSError as err:
             log.info("could not raise priority to nice %d (%s): running at normal priority", nice, err.strerror)
     if realtime > 0 and hasattr(os, "sched_setscheduler"):
-        policy = os.SCHED_RR
         tids = {threading.get_native_id(), *(control_threads or [])}
         tids |= {t for t in _threads() if _thread_name(t).startswith(ZENOH_THREADS)}
         try:
             for tid in sorted(tids):
                 try:
-                    os.sched_setscheduler(tid, policy, os.sched_param(realtime))
+                    os.sched_setscheduler(tid, os.SCHED_RR, os.sched_param(realtime))
                 except ProcessLookupError:
                     pass
         except OSError as err:
