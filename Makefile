@@ -63,9 +63,10 @@ PLATFORMS    := --platform manylinux_2_28_x86_64 --platform manylinux_2_17_x86_6
 docker-base:
 	@if docker image inspect $(DOCKER_BASE) >/dev/null 2>&1; then echo "docker: base $(DOCKER_BASE) present"; else \
 	  mkdir -p $(DOCKER_CACHE); \
-	  if [ ! -s $(DOCKER_CACHE)/bookworm-rootfs.tar ]; then \
-	    mmdebstrap --variant=minbase --include=python3,python3-venv,ca-certificates bookworm \
-	      $(DOCKER_CACHE)/bookworm-rootfs.tar.part && mv $(DOCKER_CACHE)/bookworm-rootfs.tar.part $(DOCKER_CACHE)/bookworm-rootfs.tar; \
+	  if [ ! -f $(DOCKER_CACHE)/bookworm-rootfs.tar ] || [ ! -s $(DOCKER_CACHE)/bookworm-rootfs.tar ]; then \
+	    rm -rf $(DOCKER_CACHE)/bookworm-rootfs.tar $(DOCKER_CACHE)/bookworm-rootfs.part.tar; \
+	    mmdebstrap --variant=minbase --format=tar --include=python3,python3-venv,ca-certificates bookworm \
+	      $(DOCKER_CACHE)/bookworm-rootfs.part.tar && mv $(DOCKER_CACHE)/bookworm-rootfs.part.tar $(DOCKER_CACHE)/bookworm-rootfs.tar; \
 	  fi; \
 	  docker import $(DOCKER_CACHE)/bookworm-rootfs.tar $(DOCKER_BASE); \
 	fi
