@@ -1,7 +1,8 @@
 """A change of configuration, checked once, the same way wherever it happens.
 
 The configuration store (PUT, PATCH, rollback over the API) and every running stage
-(taking a section published by the api stage) call :func:`with_section`: the whole
+(taking a revision published by the api stage) call :func:`with_section` or
+:func:`with_sections`: the whole
 config is validated by the one pydantic model, then against the machine envelope
 (:func:`atlas_cueing.envelope.envelope_problems`; paths and API host too when the envelope
 is bound to an install), then for fitness to drive the machine (:func:`drivable_problems`).
@@ -94,10 +95,23 @@ def with_section(cfg: PlatformConfig, section: str, value: Any, patch: bool = Fa
     for a value that is invalid, beyond ``envelope`` (None: as in :func:`validated`) or unfit
     to drive.
     """
-    if section not in SECTIONS:
-        raise ChangeRefusedError(404, f"unknown section {section!r}; sections are: {', '.join(SECTIONS)}")
-    if not isinstance(value, dict):
-        raise ChangeRefusedError(422, [{"field": section, "reason": f"expected an object, got {type(value).__name__}"}])
+    if patch and section in SECTIONS and isinstance(value, dict):
+        value = merge_patch(cfg.model_dump(mode="json").get(section) or {}, value)
+    return with_sections(cfg, {section: value}, envelope)
+
+
+def with_sections(cfg: PlatformConfig, values: dict[str, Any],
+                  envelope: MachineEnvelope | None = None) -> PlatformConfig:
+    """``cfg`` with every section of ``values`` replaced at once, validated whole once (a
+    revision that changes several sections is one change: no half-applied mixture of old
+    and new is ever checked or driven). Raises :class:`ChangeRefusedError` as
+    :func:`with_section`."""
     data = cfg.model_dump(mode="json")
-    data[section] = merge_patch(data.get(section) or {}, value) if patch else value
+    for section, value in values.items():
+        if section not in SECTIONS:
+            raise ChangeRefusedError(404, f"unknown section {str(section)[:40]!r}; sections are: {', '.join(SECTIONS)}")
+        if not isinstance(value, dict):
+            raise ChangeRefusedError(422, [{"field": section,
+                                            "reason": f"expected an object, got {type(value).__name__}"}])
+        data[section] = value
     return validated(data, envelope)

@@ -27,7 +27,7 @@ from typing import Any
 import yaml
 
 from .atomic import atomic_write_text
-from .config import PlatformConfig
+from .config import SECTIONS, PlatformConfig
 from .config_change import ChangeRefusedError, merge_patch, validated, with_section
 from .envelope import MachineEnvelope, check_config, default_envelope
 
@@ -140,6 +140,15 @@ class ConfigStore:
         with self.lock:
             cfg = self.propose(section, body, patch)  # an invalid change is 422 whatever its If-Match
             return self.accept(cfg, f"{'PATCH' if patch else 'PUT'} {section}", expected)
+
+    def replace(self, data: Any, expected: int | None) -> int:
+        """Make a whole config (decoded JSON) the new revision, every section at once: one
+        revision, or nothing changed (an invalid config is 422 whatever its If-Match)."""
+        with self.lock:
+            cfg = self.candidate(data)
+            old, new = self.current.model_dump(mode="json"), cfg.model_dump(mode="json")
+            changed = [s for s in SECTIONS if old.get(s) != new.get(s)]
+            return self.accept(cfg, f"PUT config ({', '.join(changed) or 'no change'})", expected)
 
     def rollback(self, n: int, expected: int | None) -> int:
         with self.lock:

@@ -93,6 +93,15 @@ def resolve_token(cfg: PlatformConfig, state_dir: Path, announce: bool = True) -
 # -- zenoh side ----------------------------------------------------------------------------------
 
 
+def revision_messages(revision: int, old: PlatformConfig, new: PlatformConfig) -> dict[str, str]:
+    """The config messages of a revision: one per changed section (JSON, keyed by section),
+    each naming every section the revision changed, so that a stage takes them as one change."""
+    o, n = old.model_dump(mode="json"), new.model_dump(mode="json")
+    sections = {s: n[s] for s in SECTIONS if o.get(s) != n.get(s)}
+    return {s: json.dumps({"revision": revision, "section": s, "value": v, "sections": sections})
+            for s, v in sections.items()}
+
+
 class Bus:
     """What the API says to and hears from the running stages, over zenoh."""
 
@@ -124,12 +133,10 @@ class Bus:
 
     def publish_config(self, revision: int, old: PlatformConfig, new: PlatformConfig) -> list[str]:
         """Publish every section that changed; returns their names."""
-        o, n = old.model_dump(mode="json"), new.model_dump(mode="json")
-        changed = [s for s in SECTIONS if o.get(s) != n.get(s)]
-        for s in changed:
-            self.session.put(keys.config(self.pid, s), self.section_message(s, revision, new),
-                             encoding=zenoh.Encoding.APPLICATION_JSON)
-        return changed
+        messages = revision_messages(revision, old, new)
+        for s, msg in messages.items():
+            self.session.put(keys.config(self.pid, s), msg, encoding=zenoh.Encoding.APPLICATION_JSON)
+        return list(messages)
 
     def _on_config_query(self, query: zenoh.Query) -> None:
         with self.store.lock:
@@ -287,6 +294,8 @@ VALIDATE_BODY: dict[str, Any] = {"requestBody": {"required": True, "content": {"
                "properties": {"config": {"type": "object"}}}]}}}}}
 OBJECT_BODY: dict[str, Any] = {"requestBody": {"required": True, "content": {"application/json": {
     "schema": {"type": "object", "description": "a section (PUT), a merge patch of one (PATCH) or a dry run"}}}}}
+CONFIG_BODY: dict[str, Any] = {"requestBody": {"required": True, "content": {"application/json": {
+    "schema": {"type": "object", "description": "a whole config (`config` of GET /api/v1/config)"}}}}}
 #: The bearer token every write needs (an OpenAPI security scheme; refusals are ours: 401 / 403).
 BEARER = HTTPBearer(auto_error=False, description="the API token (docs/api.md); every write needs it")
 
@@ -408,6 +417,19 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
         with store.lock:
             return JSONResponse({"revision": store.revision, "config": store.current.model_dump(mode="json"),
                                  "envelope": envelope}, headers=etag(store.revision))
+
+    @app.put("/api/v1/config", dependencies=auth, responses=errors(400, 401, 403, 412, 413, 422),
+             openapi_extra=CONFIG_BODY)
+    def put_config(body: Annotated[Any, Body()],
+                   if_match: IfMatch = None) -> JSONResponse:  # type: ignore[assignment]
+        """Replace the whole config at once (the console's form): one revision, or nothing."""
+        with store.lock:
+            old = store.current
+            try:
+                n = store.replace(body, parse_if_match(if_match))
+            except ChangeRefusedError as err:
+                return refused(err)
+            return change_response(n, None, old)
 
     @app.get("/api/v1/envelope")
     def get_envelope() -> dict:

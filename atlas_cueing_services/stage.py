@@ -69,6 +69,7 @@ class Stage:
         self.estop = False
         self.estop_reason = ""
         self.pending_restart: list[str] = []
+        self.refused_revision = -1  # the last revision refused whole (its other messages skipped)
         self.cfg_lock = threading.RLock()
         self.applying_live = False  # becomes True once the stage runs: later configs apply live
         self._own_session = True
@@ -143,9 +144,13 @@ class Stage:
         one that started before it, as soon as it answers)."""
         assert self.session is not None
         try:
+            by_revision: dict[int, dict] = {}  # the current config's sections, taken as one change
             for r in self.session.get(keys.config(self.pid, "*"), timeout=timeout):
                 if r.ok is not None:
-                    self._take_section(json.loads(r.ok.payload.to_bytes()), at_start=not self.applying_live)
+                    msg = json.loads(r.ok.payload.to_bytes())
+                    by_revision.setdefault(int(msg["revision"]), {})[msg["section"]] = msg["value"]
+            for revision, changes in sorted(by_revision.items()):
+                self._take_changes(changes, revision, at_start=not self.applying_live, whole=False)
             for r in self.session.get(keys.key(self.pid, keys.ESTOP), timeout=timeout):
                 if r.ok is not None:
                     st = json.loads(r.ok.payload.to_bytes())
@@ -160,29 +165,55 @@ class Stage:
             self.error("config_refused", f"unreadable config message: {err}")
 
     def _take_section(self, msg: dict, at_start: bool) -> None:
-        from atlas_cueing.config import LIVE_SECTIONS
-        from atlas_cueing.config_change import ChangeRefusedError, with_section
+        """A config message: ``sections`` (every section its revision changed, applied as one
+        change) or one ``section`` and its ``value``."""
+        changes = msg["sections"] if "sections" in msg else {msg["section"]: msg["value"]}
+        if not isinstance(changes, dict) or not changes:
+            raise ValueError("'sections' must be an object naming at least one section")
+        self._take_changes(changes, int(msg["revision"]), at_start, whole="sections" in msg)
 
-        section, value, revision = msg["section"], msg["value"], int(msg["revision"])
+    def _take_changes(self, changes: dict, revision: int, at_start: bool, whole: bool = True) -> None:
+        """Take the sections ``changes`` of config ``revision`` at once. ``whole``: they are
+        every change of that revision (a second message of a revision already taken, or
+        refused, is skipped); else one of several messages of the revision (taken in turn)."""
+        from atlas_cueing.config import LIVE_SECTIONS
+        from atlas_cueing.config_change import ChangeRefusedError, with_sections
+
         with self.cfg_lock:
-            if revision < self.config_revision:
+            if revision < self.config_revision or (whole and revision in (self.config_revision,
+                                                                          self.refused_revision)):
                 return
+            names = ", ".join(changes)
             try:
-                cfg = with_section(self.cfg, section, value)
+                full = with_sections(self.cfg, changes)
             except ChangeRefusedError as err:
-                self.error("config_refused", f"revision {revision} {section}: {err.detail}")
+                self.refused_revision = revision
+                self.error("config_refused", f"revision {revision} {names}: {err.detail}")
                 return
-            same = cfg.model_dump()[section] == self.cfg.model_dump()[section]
-            if not at_start and section not in LIVE_SECTIONS:
-                if not same:
-                    self.pending_restart.append(section)
-                    self.log.info("revision %d: %s applies when this stage restarts", revision, section)
-                self.config_revision = revision
-                return
-            if not at_start and not same:
-                self.on_config(cfg)
-                self.log.info("revision %d: %s applied live", revision, section)
-            self.cfg = cfg
+            old, new = self.cfg.model_dump(mode="json"), full.model_dump(mode="json")
+            changed = [s for s in changes if old[s] != new[s]]
+            later = [s for s in changed if s not in LIVE_SECTIONS]
+            live = [s for s in changed if s in LIVE_SECTIONS]
+            if at_start or not changed:
+                self.cfg = full
+            else:
+                cfg = full
+                if later and live:  # the live part alone, beside the sections kept until a restart
+                    try:
+                        cfg = with_sections(self.cfg, {s: changes[s] for s in live})
+                    except ChangeRefusedError as err:
+                        self.log.warning("revision %d: %s valid only with %s: all apply when this stage "
+                                         "restarts (%s)", revision, ", ".join(live), ", ".join(later), err.detail)
+                        later, live = later + live, []
+                for s in later:
+                    if s not in self.pending_restart:
+                        self.pending_restart.append(s)
+                if later:
+                    self.log.info("revision %d: %s applies when this stage restarts", revision, ", ".join(later))
+                if live:
+                    self.on_config(cfg)
+                    self.cfg = cfg
+                    self.log.info("revision %d: %s applied live", revision, ", ".join(live))
             self.config_revision = revision
 
     def on_config(self, cfg: PlatformConfig) -> None:

@@ -232,3 +232,31 @@ def test_a_restart_brings_back_the_last_accepted_revision(tmp_path):
     a.close()
     store = ConfigStore(tmp_path / "platform.yaml", tmp_path / "state")
     assert store.revision == 2 and store.current.cueing.tilt.gain == 0.25
+
+
+def test_put_of_the_whole_config_is_one_revision_or_nothing(api):
+    """The console's form writes the whole config at once: sections valid only together
+    (1250 Hz and a 2.5 ms watchdog) are one revision; a refusal changes nothing."""
+    cfg = api.client.get("/api/v1/config").json()["config"]
+    alone = {**cfg, "stages": {**cfg["stages"], "command_timeout_ms": 2.5, "ride_through_ms": 2.5}}
+    before = api.path.read_bytes()
+    r = api.client.put("/api/v1/config", json=alone, headers=AUTH)
+    assert r.status_code == 422 and any("three control periods" in d["reason"] for d in r.json()["detail"])
+    assert api.path.read_bytes() == before and api.store.revision == 1
+    assert api.client.put("/api/v1/config", json=alone | {"platform_id": "other"}, headers=AUTH).status_code == 422
+    assert api.client.put("/api/v1/config", json=[1], headers=AUTH).status_code == 422
+    assert api.client.put("/api/v1/config", json=cfg).status_code == 401
+    both = {**alone, "rates": {**cfg["rates"], "control_hz": 1250.0}}
+    assert api.client.put("/api/v1/config", json=both, headers={**AUTH, "If-Match": '"7"'}).status_code == 412
+    r = api.client.put("/api/v1/config", json=both, headers={**AUTH, "If-Match": '"1"'})
+    assert r.status_code == 200, r.text
+    assert r.json()["revision"] == 2 and r.json()["changed"] == ["rates", "stages"]
+    assert r.json()["live"] == ["stages"] and r.json()["on_restart"] == ["rates"]
+    saved = load_config(api.path)
+    assert saved.rates.control_hz == 1250.0 and saved.stages.command_timeout_ms == 2.5
+    assert api.client.get("/api/v1/config/history").json()["history"][-1]["change"] == "PUT config (rates, stages)"
+    deadline = time.monotonic() + 5
+    while len(api.published) < 2 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert sorted(m["section"] for m in api.published) == ["rates", "stages"]
+    assert all(m["revision"] == 2 and sorted(m["sections"]) == ["rates", "stages"] for m in api.published)

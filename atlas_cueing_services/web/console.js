@@ -485,19 +485,16 @@ $("config-form").addEventListener("submit", async (ev) => {
   const changed = Object.keys(candidate).filter((s) => s !== "platform_id" &&
     JSON.stringify(candidate[s]) !== JSON.stringify(state.config[s]));
   if (!changed.length) { $("form-msg").textContent = "nothing to apply"; return; }
-  let rev = state.revision;
+  // one write of the whole config: one revision, or nothing changed (never half a form)
   try {
-    for (const s of changed) {
-      const r = await write("PUT", `/api/v1/config/${s}`, candidate[s], { "If-Match": `"${rev}"` });
-      if (r.status !== 200) {
-        showErrors(r.data && r.data.detail);
-        $("form-msg").textContent = `${s} refused (HTTP ${r.status})`;
-        await loadConfig(false);
-        return;
-      }
-      rev = r.data.revision;
+    const r = await write("PUT", "/api/v1/config", candidate, { "If-Match": `"${state.revision}"` });
+    if (r.status !== 200) {
+      showErrors(r.data && r.data.detail);
+      $("form-msg").textContent = `refused (HTTP ${r.status}): nothing changed`;
+      await loadConfig(false);
+      return;
     }
-    $("form-msg").textContent = `applied: revision ${rev} (${changed.join(", ")})`;
+    $("form-msg").textContent = `applied: revision ${r.data.revision} (${changed.join(", ")})`;
   } catch (e) { $("form-msg").textContent = `not applied: ${e.message}`; $("form-error").textContent = e.message; return; }
   await loadConfig();
 });
