@@ -8,6 +8,9 @@ BIN    := $(VENV)/bin
 CONFIG ?=
 # Small matrices only: no BLAS thread pool (its spinning threads steal the other core).
 export OPENBLAS_NUM_THREADS ?= 1
+# Python's bytecode cache on, whatever the environment says: a stage process (and each test
+# that starts one) otherwise compiles numpy, scipy, zenoh's bindings... from source at start.
+unexport PYTHONDONTWRITEBYTECODE
 
 .PHONY: run test test-fast lint bench clean vendor-web docs-screenshots docker docker-base docker-up docker-down \
         docker-smoke
@@ -21,10 +24,13 @@ $(BIN)/atlas-cueing: pyproject.toml
 run: $(BIN)/atlas-cueing
 	$(BIN)/atlas-cueing run $(if $(CONFIG),--config $(CONFIG))
 
+# The whole suite: the tests without stage processes on both cores, then the process tests
+# one at a time (each starts a pipeline of its own that wants the two cores).
 test: $(BIN)/atlas-cueing
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -m "not process" -n 2
+	$(BIN)/python -m pytest -q -m process
 
-# Everything but the tests that start stage processes, on both cores (under a minute).
+# Everything but the tests that start stage processes, on both cores.
 test-fast: $(BIN)/atlas-cueing
 	$(BIN)/python -m pytest -q -m "not process" -n 2
 

@@ -17,6 +17,10 @@ class UsageError(ValueError):
     """Bad input named precisely; exit code 2."""
 
 
+class InputError(ValueError):
+    """A vehicle file that cannot be used; the message names the row and the column."""
+
+
 def print_json(obj: object) -> None:
     print(dumps(obj))
 

@@ -5,9 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from .cli_common import UsageError, load_cli_config
+from .cli_common import InputError, UsageError, load_cli_config
 from .jsonutil import dumps
-from .vehicle_io import InputError
 
 
 def _cfg(args: argparse.Namespace):

@@ -10,10 +10,12 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .engine import VehicleRecording
+if TYPE_CHECKING:  # the engine (python-control) is imported when a manoeuvre is made, not for its name
+    from .engine import VehicleRecording
 from .frames import G0, euler_from_quaternion, quaternion_from_euler, rotation_matrix
 
 G_N = np.array([0.0, 0.0, G0])
@@ -133,6 +135,8 @@ def maneuver(name: str, rate_hz: float = 120.0, duration_s: float | None = None)
     fn, dur = MANEUVERS[name]
     t = np.arange(0.0, (duration_s or dur) + 1e-9, 1.0 / rate_hz)
     q, w, f = fn(t)
+    from .engine import VehicleRecording
+
     return VehicleRecording(t=t, f_B=f, w_B=w, q_NB=q)
 
 

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .atomic import atomic_write_text
+from .cli_common import InputError
 from .engine import VehicleRecording
 from .frames import G0, quaternion_from_euler
 from .messages import COMMAND_ROW, VEHICLE_TABLE
@@ -29,10 +30,6 @@ ATTITUDE = ("phi", "theta", "psi")
 MAX_SPECIFIC_FORCE_M_S2 = 30.0 * G0
 MAX_RATE_RAD_S = 50.0
 MAX_ANGLE_RAD = 1.0e4  # unwrapped headings and roll angles are allowed
-
-
-class InputError(ValueError):
-    """A vehicle file that cannot be used; the message names the row and the column."""
 
 
 def read_vehicle_csv(path: str | Path, need_attitude: bool = False) -> VehicleRecording:

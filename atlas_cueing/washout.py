@@ -28,7 +28,10 @@ exact inverse kinematics omega = G Omega.
 
 from __future__ import annotations
 
+import collections
+import json
 import math
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -101,8 +104,33 @@ class WashoutDesign:
     prm: np.ndarray  # (N_PARAMS,)
 
 
+#: The last designs, by what they depend on: validating a change (the api, each stage),
+#: preparing it and a rollback to a recent config design the same filters again; a c2d of
+#: the 24 filters costs 0.1-0.4 s here.
+_DESIGNS: collections.OrderedDict[str, WashoutDesign] = collections.OrderedDict()
+_DESIGNS_MAX = 16
+_DESIGNS_LOCK = threading.Lock()
+
+
 def design(cfg: PlatformConfig) -> WashoutDesign:
-    """Design and discretise every washout filter of ``cfg`` at the control rate."""
+    """Design and discretise every washout filter of ``cfg`` at the control rate (a copy of
+    a recent design of the same ``cueing``, ``gantry`` and control rate when there is one)."""
+    key = json.dumps([cfg.cueing.model_dump(mode="json"), cfg.gantry.model_dump(mode="json"),
+                      cfg.rates.control_hz], sort_keys=True)
+    with _DESIGNS_LOCK:
+        d = _DESIGNS.get(key)
+        if d is not None:
+            _DESIGNS.move_to_end(key)
+    if d is None:
+        d = _design(cfg)  # outside the lock: a design on the retune worker never blocks another
+        with _DESIGNS_LOCK:
+            _DESIGNS[key] = d
+            while len(_DESIGNS) > _DESIGNS_MAX:
+                _DESIGNS.popitem(last=False)
+    return WashoutDesign(dt=d.dt, filters=dict(d.filters), fb=d.fb.copy(), fa=d.fa.copy(), prm=d.prm.copy())
+
+
+def _design(cfg: PlatformConfig) -> WashoutDesign:
     c = cfg.cueing
     dt = 1.0 / cfg.rates.control_hz
     m = c.discretisation

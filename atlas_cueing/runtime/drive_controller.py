@@ -149,6 +149,11 @@ class DriveLimits:
                                self.wheel_accel])
 
 
+def _horizon_end(cmd: MotionCommand) -> float:
+    """Control time of the last node of a command's horizon [s] (as ``horizon_nodes``)."""
+    return cmd.horizon_t0_s + cmd.horizon_step_s * HORIZON_NODES
+
+
 class DriveController:
     """Motion commands in, actuator commands out, within the limits (module doc)."""
 
@@ -187,6 +192,10 @@ class DriveController:
         self.plan = np.zeros((HORIZON_NODES + 1, 16))
         self.plan_n = 0
         self._plan_meta = (0, 0, 0)  # (flags, source seq, source stamp) of the plan's command
+        # the plan is made from its command only when a tick rides on it (most never do):
+        # until then the command waits here, and the time of the plan's last row is known
+        self._plan_cmd: MotionCommand | None = None
+        self._plan_end = -math.inf
         self.played_until: float | None = None  # control time played out of the plan
         self.ride_since: float | None = None
         self.ride_ticks = 0
@@ -317,8 +326,8 @@ class DriveController:
             # following it would step time back. Its horizon is the plan if it reaches
             # further, and the ride waits for the next command, the stream being alive
             if self.played_until is not None:
-                nodes = cmd.horizon_nodes() if self.ride_through_s > 0 else None
-                if nodes is not None and nodes[-1, 0] > self.plan[self.plan_n - 1, 0] + 1e-9:
+                if self.ride_through_s > 0 and cmd.horizon_step_s > 0.0 and \
+                        _horizon_end(cmd) > self._plan_end + 1e-9:
                     self._take_plan(cmd)
                 self._next_ride = max(self._next_ride, now + REANCHOR_PERIODS * self.dt)
             self.counters["late_commands"] += 1
@@ -357,22 +366,34 @@ class DriveController:
         return self.cfg.stages.ride_through_s
 
     def _take_plan(self, cmd: MotionCommand) -> None:
-        """The command's setpoint and the part of its horizon after it, as the plan."""
+        """The command's setpoint and the part of its horizon after it, as the plan (made
+        when a tick first rides on it: :meth:`_make_plan`)."""
+        ahead = self.ride_through_s > 0 and cmd.horizon_step_s > 0.0 and _horizon_end(cmd) > cmd.t_s + 1e-9
+        self._plan_cmd = cmd
+        self.plan_n = 1 + ahead  # 2: at least one row ahead (the count is known once it is made)
+        self._plan_end = _horizon_end(cmd) if ahead else cmd.t_s
+        self._plan_meta = (cmd.flags & ~(F_HELD | F_RIDE_THROUGH), cmd.source_seq, cmd.source_stamp_ns)
+
+    def _make_plan(self) -> None:
+        cmd, self._plan_cmd = self._plan_cmd, None
+        if cmd is None:
+            return
         P = self.plan
         P[0, 0] = cmd.t_s
         P[0, 1:10] = (*cmd.p, *cmd.v, *cmd.a)
         P[0, 10:16] = (*cmd.Omega, *cmd.Omega_dot)
         n = 1
-        nodes = cmd.horizon_nodes() if self.ride_through_s > 0 else None
-        if nodes is not None:
+        if self.plan_n > 1:
+            nodes = cmd.horizon_nodes()
+            assert nodes is not None
             ahead = nodes[nodes[:, 0] > cmd.t_s + 1e-9]
             P[1:1 + len(ahead)] = ahead
             n += len(ahead)
         self.plan_n = n
-        self._plan_meta = (cmd.flags & ~(F_HELD | F_RIDE_THROUGH), cmd.source_seq, cmd.source_stamp_ns)
 
     def _plan_at(self, t: float) -> np.ndarray | None:
         """The plan's setpoint at control time t (linear between its rows), None past it."""
+        self._make_plan()
         P, n = self.plan, self.plan_n
         if n < 2 or t > P[n - 1, 0] + 1e-9:
             return None
@@ -396,7 +417,7 @@ class DriveController:
         t = self.t_s + self.dt
         sp = self._plan_at(t)
         if sp is None:  # played out: quiet until the watchdog's timeout
-            self.plan_n = 1
+            self.plan_n, self._plan_end = 1, self.plan[0, 0]
             return None
         if self.played_until is None:
             self.ride_since = now
@@ -447,7 +468,7 @@ class DriveController:
         self._next_hold = max(self._next_hold + self.dt, now)  # late: one tick, never a burst
         if self.played_until is not None:
             self._ride_over(now, "then held")
-        self.plan_n = 0
+        self.plan_n, self._plan_cmd, self._plan_end = 0, None, -math.inf
         moving = not self.s.at_rest()
         if not self.holding:
             self.holding, self.hold_since = True, now
