@@ -529,3 +529,22 @@ def test_a_sphere_limit_tightened_while_accelerating_is_no_step_of_acceleration(
     assert om[-1] <= min(value, cfg.drives.max_sphere_rate_rad_s) + 1e-9 or \
         np.abs(G @ drv.s.Omega).max() <= value + 1e-9
     assert max(om) <= 3.9 * 1.02  # never faster than it was asked
+
+
+@pytest.mark.parametrize("field", ["p", "Omega", "wheels", "horizon"])
+def test_a_nan_handed_over_in_process_is_refused_wherever_it_sits(field):
+    """The fused control process hands commands over without decoding them: a NaN after
+    the first element of a vector (which ``max`` passes over) is refused all the same."""
+    import dataclasses
+
+    r = Rig()
+    r.fly(maneuver("coordinated_turn", duration_s=2.0))
+    cmd = r.motion[-1]
+    assert cmd.horizon_step_s > 0.0
+    vals = list(getattr(cmd, field))
+    vals[1] = math.nan
+    bad = dataclasses.replace(cmd, **{field: tuple(vals)}, header=dataclasses.replace(cmd.header, seq=cmd.header.seq + 1))
+    n = len(r.out)
+    assert r.drv.on_command(bad, r.now, 0) is None
+    assert r.drv.counters["invalid_commands"] == 1 and len(r.out) == n
+    assert np.isfinite(r.drv.s.p).all() and np.isfinite(r.drv.s.Omega).all()

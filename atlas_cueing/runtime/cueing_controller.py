@@ -46,6 +46,7 @@ import numpy as np
 from ..config import PlatformConfig
 from ..engine import CueingEngine, PreparedConfig
 from ..frames import G0
+from ..jit import compiled
 from ..messages import (
     F_ESTOP,
     F_STALE_SOURCE,
@@ -73,6 +74,19 @@ MAX_SOURCE_RATE_HZ = 4000.0
 SANE_OMEGA_RAD_S = 50.0
 SANE_STROKE = 1.5
 
+
+@compiled
+def _sane_row(row: np.ndarray, P: np.ndarray) -> bool:
+    """A command row fit to send: finite, |Omega| <= SANE_OMEGA_RAD_S on every axis and the
+    gantry within SANE_STROKE times its stroke P [m]."""
+    for x in row:
+        if not math.isfinite(x):
+            return False
+    for i in range(3):
+        if abs(row[C_OM + i]) > SANE_OMEGA_RAD_S or abs(row[C_P + i]) > SANE_STROKE * P[i]:
+            return False
+    return True
+
 #: After new input the horizon is predicted again at the next tick, but no sooner than this
 #: many ticks after the last prediction (each costs ~50 engine ticks: a source at the control
 #: rate would otherwise pay them every tick). The horizon is at most this old after new input.
@@ -96,6 +110,7 @@ class CueingController:
         self.engine = engine or CueingEngine(cfg)
         self.dt = self.engine.dt
         self.limits = Limits(cfg)
+        _sane_row(np.zeros(C_OM + 3), self.limits.P)  # compiled (or loaded) now, not at the first tick
         self.stream_id = stream_id
         self.seq = 0
         self.follower = StreamFollower(takeover_s=cfg.stages.source_timeout_ms * 1e-3, rate_hz=MAX_SOURCE_RATE_HZ,
@@ -327,11 +342,7 @@ class CueingController:
         return command_row(p=s.p, v=s.v, a=s.a, q_WC=s.q, Omega=s.Omega, Omega_dot=np.zeros(3), wheels=G @ s.Omega)
 
     def _sane(self, row: np.ndarray) -> bool:
-        if not np.isfinite(row).all():
-            return False
-        if float(np.abs(row[C_OM:C_OM + 3]).max()) > SANE_OMEGA_RAD_S:
-            return False
-        return bool(np.all(np.abs(row[C_P:C_P + 3]) <= SANE_STROKE * self.limits.P))
+        return _sane_row(row, self.limits.P)
 
     def _recover(self) -> None:
         """Whatever slipped through: start the washout and the conditioning afresh and

@@ -149,6 +149,13 @@ class DriveLimits:
                                self.wheel_accel])
 
 
+def _beyond(values: tuple) -> bool:
+    """Some value not finite or of magnitude above MAX_MAGNITUDE. (``max`` alone misses a NaN
+    after the first element: every comparison with it is false; the sum carries it.)"""
+    m = max(map(abs, values), default=0.0)
+    return not m <= MAX_MAGNITUDE or math.isnan(sum(values))
+
+
 def _horizon_end(cmd: MotionCommand) -> float:
     """Control time of the last node of a command's horizon [s] (as ``horizon_nodes``)."""
     return cmd.horizon_t0_s + cmd.horizon_step_s * HORIZON_NODES
@@ -279,19 +286,21 @@ class DriveController:
             return "attitude quaternion not of unit norm"
         # beyond any machine by orders of magnitude: not a command but a fault (and the
         # arithmetic of following it could overflow)
-        for name, x in (("p", cmd.p), ("v", cmd.v), ("a", cmd.a), ("Omega", cmd.Omega),
-                        ("Omega_dot", cmd.Omega_dot), ("wheels", cmd.wheels)):
-            m = max(map(abs, x), default=0.0)
-            if not m <= MAX_MAGNITUDE:  # (not finite either: a command handed over in-process)
-                return f"{name} {m:.3g} beyond any machine (> {MAX_MAGNITUDE:g})"
+        # (not finite either: a command handed over in-process is not decoded)
+        if _beyond(cmd.p + cmd.v + cmd.a + cmd.Omega + cmd.Omega_dot + cmd.wheels):
+            for name, x in (("p", cmd.p), ("v", cmd.v), ("a", cmd.a), ("Omega", cmd.Omega),
+                            ("Omega_dot", cmd.Omega_dot), ("wheels", cmd.wheels)):
+                if _beyond(x):
+                    m = max((abs(v) for v in x if not abs(v) <= MAX_MAGNITUDE))
+                    return f"{name} {m:.3g} beyond any machine (> {MAX_MAGNITUDE:g})"
         if cmd.horizon_step_s > 0.0:
             span = HORIZON_NODES * cmd.horizon_step_s
             if not (0.5 * self.dt <= cmd.horizon_step_s <= 1.0):
                 return f"horizon step {cmd.horizon_step_s:.3g} s outside [{0.5 * self.dt:.3g}, 1] s"
             if not (cmd.t_s - span <= cmd.horizon_t0_s <= cmd.t_s + 1e-9):
                 return f"horizon starts at {cmd.horizon_t0_s:.6g} s, not within {span:.3g} s before the command"
-            m = max(map(abs, cmd.horizon), default=0.0)
-            if not m <= MAX_MAGNITUDE:
+            if _beyond(cmd.horizon):
+                m = max((abs(v) for v in cmd.horizon if not abs(v) <= MAX_MAGNITUDE))
                 return f"horizon value {m:.3g} beyond any machine"
         return None
 
