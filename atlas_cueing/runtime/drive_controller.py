@@ -291,7 +291,7 @@ class DriveController:
             for name, x in (("p", cmd.p), ("v", cmd.v), ("a", cmd.a), ("Omega", cmd.Omega),
                             ("Omega_dot", cmd.Omega_dot), ("wheels", cmd.wheels)):
                 if _beyond(x):
-                    m = max((abs(v) for v in x if not abs(v) <= MAX_MAGNITUDE))
+                    m = max(abs(v) for v in x if not abs(v) <= MAX_MAGNITUDE)
                     return f"{name} {m:.3g} beyond any machine (> {MAX_MAGNITUDE:g})"
         if cmd.horizon_step_s > 0.0:
             span = HORIZON_NODES * cmd.horizon_step_s
@@ -300,7 +300,7 @@ class DriveController:
             if not (cmd.t_s - span <= cmd.horizon_t0_s <= cmd.t_s + 1e-9):
                 return f"horizon starts at {cmd.horizon_t0_s:.6g} s, not within {span:.3g} s before the command"
             if _beyond(cmd.horizon):
-                m = max((abs(v) for v in cmd.horizon if not abs(v) <= MAX_MAGNITUDE))
+                m = max(abs(v) for v in cmd.horizon if not abs(v) <= MAX_MAGNITUDE)
                 return f"horizon value {m:.3g} beyond any machine"
         return None
 
