@@ -543,7 +543,8 @@ def test_a_nan_handed_over_in_process_is_refused_wherever_it_sits(field):
     assert cmd.horizon_step_s > 0.0
     vals = list(getattr(cmd, field))
     vals[1] = math.nan
-    bad = dataclasses.replace(cmd, **{field: tuple(vals)}, header=dataclasses.replace(cmd.header, seq=cmd.header.seq + 1))
+    header = dataclasses.replace(cmd.header, seq=cmd.header.seq + 1)
+    bad = dataclasses.replace(cmd, **{field: tuple(vals)}, header=header)
     n = len(r.out)
     assert r.drv.on_command(bad, r.now, 0) is None
     assert r.drv.counters["invalid_commands"] == 1 and len(r.out) == n
