@@ -150,10 +150,10 @@ class DriveLimits:
 
 
 def _beyond(values: tuple) -> bool:
-    """Some value not finite or of magnitude above MAX_MAGNITUDE. (``max`` alone misses a NaN
-    after the first element: every comparison with it is false; the sum carries it.)"""
-    m = max(map(abs, values), default=0.0)
-    return not m <= MAX_MAGNITUDE or math.isnan(sum(values))
+    """Some value not finite or of magnitude above MAX_MAGNITUDE (``values`` not empty).
+    ``max``/``min`` miss a NaN after the first element (every comparison with it is false):
+    the sum carries it."""
+    return not (max(values) <= MAX_MAGNITUDE and min(values) >= -MAX_MAGNITUDE) or math.isnan(sum(values))
 
 
 def _horizon_end(cmd: MotionCommand) -> float:
