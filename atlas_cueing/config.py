@@ -320,6 +320,11 @@ class StagesConfig(_Model):
     #: process; 0: normal scheduling at ``nice``). Needs the privilege (CAP_SYS_NICE or an
     #: rtprio limit); without it the stage says so once and runs at ``nice``.
     realtime_priority: int = Field(default=10, ge=0, le=99)
+    #: CPUs the control path's threads (those of ``realtime_priority``) are pinned to, e.g.
+    #: [1] to keep them off the core that takes the machine's interrupts; empty: no pinning
+    #: (the default: on a two-core machine the scheduler's choice did as well). A CPU the
+    #: process may not use is said once in the log, and the threads stay unpinned.
+    cpu_affinity: list[Annotated[int, Field(ge=0, le=1023)]] = Field(default_factory=list, max_length=64)
     #: ``run``: cueing and the drive side as two processes (split: the drive side's
     #: watchdog brakes when cueing stalls or dies; the drive side may be on its own host)
     #: or one (fused: no zenoh hop between them, but one stall or crash stops both).

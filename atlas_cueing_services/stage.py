@@ -323,7 +323,8 @@ class Stage:
         """Between :meth:`open` and :meth:`run`: priority, the collector, live configs
         from now on, and the liveliness token (alive means ready)."""
         raise_priority(self.cfg.stages.nice, self.log, self.cfg.stages.realtime_priority if self.realtime else 0,
-                       [t.native_id for t in self.stream_threads if t.native_id is not None])
+                       [t.native_id for t in self.stream_threads if t.native_id is not None],
+                       self.cfg.stages.cpu_affinity)
         self.log.info("started (platform %s, pid %d)", self.pid, os.getpid())
         quiet_collector()
         with self.cfg_lock:
@@ -374,7 +375,8 @@ EVERY_CAPACITY = 256
 ZENOH_THREADS = ("rx-", "tx-", "net-", "acc-", "app-")
 
 
-def raise_priority(nice: int, log: logging.Logger, realtime: int = 0, control_threads: list[int] | None = None) -> None:
+def raise_priority(nice: int, log: logging.Logger, realtime: int = 0, control_threads: list[int] | None = None,
+                   cpus: list[int] | None = None) -> None:
     """Run the control path ahead of batch work on the same machine (needs the right to;
     without it the stage runs at normal priority and says so, once).
 
@@ -387,12 +389,14 @@ def raise_priority(nice: int, log: logging.Logger, realtime: int = 0, control_th
     braking drives during live retunes).
 
     A process started from such a thread inherits SCHED_RR: the control stages start none
-    (the bench starts its CPU hogs at normal priority explicitly).
+    (the bench starts its CPU hogs at normal priority explicitly). ``cpus``: the CPUs the
+    control path's threads are pinned to (``stages.cpu_affinity``; only with ``realtime``).
 
     The stages sleep between ticks, so this only decides who runs first when a message
     arrives: measured here beside a CPU hog per core, a 1 ms sleep woke p99.9 839 us late
     at nice -10 and 165 us late under SCHED_RR.
     """
+    in_force = 0  # the nice the threads run at
     if nice < 0:
         try:
             for tid in _threads():
@@ -400,6 +404,7 @@ def raise_priority(nice: int, log: logging.Logger, realtime: int = 0, control_th
                     os.setpriority(os.PRIO_PROCESS, tid, nice)
                 except ProcessLookupError:  # a thread that has ended since
                     pass
+            in_force = nice
         except OSError as err:
             log.info("could not raise priority to nice %d (%s): running at normal priority", nice, err.strerror)
     if realtime > 0 and hasattr(os, "sched_setscheduler"):
@@ -413,7 +418,32 @@ def raise_priority(nice: int, log: logging.Logger, realtime: int = 0, control_th
                     pass
         except OSError as err:
             log.info("could not get SCHED_RR priority %d (%s): normal scheduling at nice %d", realtime,
-                     err.strerror, nice)
+                     err.strerror, in_force)
+        if cpus:
+            pin_threads(sorted(tids), cpus, log)
+
+
+def pin_threads(tids: list[int], cpus: list[int], log: logging.Logger) -> bool:
+    """Pin each thread of ``tids`` (native ids) to ``cpus``; a CPU this process may not use
+    (or the right to pin missing) is said once, and the threads stay as they were."""
+    allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
+    missing = sorted(set(cpus) - allowed)
+    if not hasattr(os, "sched_setaffinity") or missing:
+        log.info("could not pin the control path to CPUs %s (%s): left to the scheduler", cpus,
+                 f"CPUs {missing} not available to this process (it may use {sorted(allowed)})" if missing
+                 else "no CPU affinity on this system")
+        return False
+    try:
+        for tid in tids:
+            try:
+                os.sched_setaffinity(tid, set(cpus))
+            except ProcessLookupError:
+                pass
+    except OSError as err:
+        log.info("could not pin the control path to CPUs %s (%s): left to the scheduler", cpus, err.strerror)
+        return False
+    log.info("control path pinned to CPUs %s", cpus)
+    return True
 
 
 def _thread_name(tid: int) -> str:

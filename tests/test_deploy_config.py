@@ -72,3 +72,33 @@ def test_the_api_token_reaches_the_api_stage_alone(tmp_path, monkeypatch):
             assert TOKEN_ENV not in env and env["PATH"] == os.environ["PATH"]
     finally:
         sup.session.close()
+
+
+def test_the_control_path_is_pinned_to_the_cpus_asked_for_or_says_why_not(caplog):
+    """``stages.cpu_affinity``: the given threads pinned (this thread here, restored after);
+    a CPU this process may not use refused in the log, nothing pinned."""
+    import logging
+    import os
+    import threading
+
+    from atlas_cueing.config import PlatformConfig, default_config
+    from atlas_cueing_services.stage import pin_threads
+
+    data = default_config().model_dump(mode="json")
+    data["stages"]["cpu_affinity"] = [1, -1]
+    with pytest.raises(Exception, match="cpu_affinity"):
+        PlatformConfig.model_validate(data)
+    before = os.sched_getaffinity(0)
+    one = min(before)
+    log = logging.getLogger("atlas.test")
+    tid = threading.get_native_id()
+    try:
+        with caplog.at_level(logging.INFO, logger="atlas.test"):
+            assert pin_threads([tid], [one], log)
+            assert os.sched_getaffinity(0) == {one}
+            os.sched_setaffinity(0, before)
+            assert not pin_threads([tid], [1023], log)
+        assert os.sched_getaffinity(0) == before
+        assert "not available to this process" in caplog.text and "pinned to CPUs" in caplog.text
+    finally:
+        os.sched_setaffinity(0, before)
