@@ -74,7 +74,8 @@ def form_fields(schema: dict, values: dict, live_sections: tuple[str, ...] = (),
 
     ``path`` (dotted), ``section``, ``label`` (with ``[unit]`` when it has one), ``unit``,
     ``kind`` (``number``, ``integer``, ``text``, ``select``, ``bool``, ``list`` (strings,
-    comma separated) or ``json`` (anything else, edited as JSON)), ``value``, ``nullable``,
+    comma separated) or ``json`` (anything else, a list of numbers of no fixed length
+    included, edited as JSON)), ``value``, ``nullable``,
     ``options`` (select), the schema's bounds, ``help`` (its description) and ``live``
     (its section applies to a running pipeline; else at the next restart)."""
     out: list[dict[str, Any]] = []
@@ -112,7 +113,10 @@ def form_fields(schema: dict, values: dict, live_sections: tuple[str, ...] = (),
             leaf(path, node, value, "text", nullable, **({"pattern": node["pattern"]} if "pattern" in node else {}))
         elif typ == "array" and isinstance(value, list):
             items = _resolve(schema, node.get("items", {}))
-            if items.get("type") in ("number", "integer"):
+            fixed = node.get("minItems") is not None and node.get("minItems") == node.get("maxItems")
+            if items.get("type") in ("number", "integer") and not fixed:
+                leaf(path, node, value, "json", nullable)  # a list of any length (e.g. CPUs): as JSON
+            elif items.get("type") in ("number", "integer"):
                 axes = node.get("minItems") == node.get("maxItems") == 3
                 for k, v in enumerate(value):
                     elem = {**items, "description": node.get("description", "")}
