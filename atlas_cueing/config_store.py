@@ -125,9 +125,13 @@ class ConfigStore:
             return with_section(self.current, section, body, patch, self.envelope)
 
     def accept(self, cfg: PlatformConfig, change: str, expected: int | None = None) -> int:
-        """Make ``cfg`` the current revision (file first, then history); returns its number."""
+        """Make ``cfg`` the current revision (file first, then history); returns its number.
+        A config equal to the current one makes no revision (the current number): every
+        revision changes something, and a stage that took the last one is on the store's."""
         with self.lock:
             self.check_revision(expected)
+            if cfg == self.current:
+                return self.revision
             n = self.revision + 1
             text = to_yaml(cfg)
             atomic_write_text(self.path, text)
@@ -148,7 +152,7 @@ class ConfigStore:
             cfg = self.candidate(data)
             old, new = self.current.model_dump(mode="json"), cfg.model_dump(mode="json")
             changed = [s for s in SECTIONS if old.get(s) != new.get(s)]
-            return self.accept(cfg, f"PUT config ({', '.join(changed) or 'no change'})", expected)
+            return self.accept(cfg, f"PUT config ({', '.join(changed)})", expected)
 
     def rollback(self, n: int, expected: int | None) -> int:
         with self.lock:

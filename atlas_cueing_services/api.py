@@ -95,11 +95,11 @@ def resolve_token(cfg: PlatformConfig, state_dir: Path, announce: bool = True) -
 
 def revision_messages(revision: int, old: PlatformConfig, new: PlatformConfig) -> dict[str, str]:
     """The config messages of a revision: one per changed section (JSON, keyed by section),
-    each naming every section the revision changed, so that a stage takes them as one change."""
+    each with the revision's whole ``config``: a stage takes the revision as one change, and
+    one that missed or refused an earlier revision is brought to this one all the same."""
     o, n = old.model_dump(mode="json"), new.model_dump(mode="json")
-    sections = {s: n[s] for s in SECTIONS if o.get(s) != n.get(s)}
-    return {s: json.dumps({"revision": revision, "section": s, "value": v, "sections": sections})
-            for s, v in sections.items()}
+    changed = [s for s in SECTIONS if o.get(s) != n.get(s)]
+    return {s: json.dumps({"revision": revision, "section": s, "value": n[s], "config": n}) for s in changed}
 
 
 class Bus:

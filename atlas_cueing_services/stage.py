@@ -165,17 +165,29 @@ class Stage:
             self.error("config_refused", f"unreadable config message: {err}")
 
     def _take_section(self, msg: dict, at_start: bool) -> None:
-        """A config message: ``sections`` (every section its revision changed, applied as one
-        change) or one ``section`` and its ``value``."""
-        changes = msg["sections"] if "sections" in msg else {msg["section"]: msg["value"]}
-        if not isinstance(changes, dict) or not changes:
-            raise ValueError("'sections' must be an object naming at least one section")
-        self._take_changes(changes, int(msg["revision"]), at_start, whole="sections" in msg)
+        """A config message: its revision's whole ``config`` (taken as one change), or one
+        ``section`` and its ``value`` (a message without the config)."""
+        from atlas_cueing.config import SECTIONS
+
+        if "config" in msg:
+            if not isinstance(msg["config"], dict):
+                raise ValueError("'config' must be an object")
+            changes = {s: v for s, v in msg["config"].items() if s in SECTIONS}
+        else:
+            changes = {msg["section"]: msg["value"]}
+        self._take_changes(changes, int(msg["revision"]), at_start, whole="config" in msg)
 
     def _take_changes(self, changes: dict, revision: int, at_start: bool, whole: bool = True) -> None:
         """Take the sections ``changes`` of config ``revision`` at once. ``whole``: they are
-        every change of that revision (a second message of a revision already taken, or
-        refused, is skipped); else one of several messages of the revision (taken in turn)."""
+        the revision's whole config (its other messages are then skipped, as is a revision
+        refused); else one of several messages of the revision (taken in turn).
+
+        Running, the live sections that differ from this stage's are applied (checked with
+        the sections it keeps until a restart); those others are listed in
+        ``pending_restart``, which a whole config makes exact (a section set back to what
+        the stage runs is no longer pending). A refused revision leaves everything as it
+        was and is reported (``refused_revision``); the next revision's whole config
+        brings the stage to it, the refused change included."""
         from atlas_cueing.config import LIVE_SECTIONS
         from atlas_cueing.config_change import ChangeRefusedError, with_sections
 
@@ -183,20 +195,19 @@ class Stage:
             if revision < self.config_revision or (whole and revision in (self.config_revision,
                                                                           self.refused_revision)):
                 return
-            names = ", ".join(changes)
             try:
                 full = with_sections(self.cfg, changes)
             except ChangeRefusedError as err:
                 self.refused_revision = revision
-                self.error("config_refused", f"revision {revision} {names}: {err.detail}")
+                self.error("config_refused", f"revision {revision}: {err.detail}")
                 return
             old, new = self.cfg.model_dump(mode="json"), full.model_dump(mode="json")
-            changed = [s for s in changes if old[s] != new[s]]
+            changed = [s for s in new if s in changes and old[s] != new[s]]
             later = [s for s in changed if s not in LIVE_SECTIONS]
             live = [s for s in changed if s in LIVE_SECTIONS]
-            if at_start or not changed:
+            if at_start:
                 self.cfg = full
-            else:
+            elif changed:
                 cfg = full
                 if later and live:  # the live part alone, beside the sections kept until a restart
                     try:
@@ -205,16 +216,18 @@ class Stage:
                         self.log.warning("revision %d: %s valid only with %s: all apply when this stage "
                                          "restarts (%s)", revision, ", ".join(live), ", ".join(later), err.detail)
                         later, live = later + live, []
-                for s in later:
-                    if s not in self.pending_restart:
-                        self.pending_restart.append(s)
                 if later:
                     self.log.info("revision %d: %s applies when this stage restarts", revision, ", ".join(later))
                 if live:
                     self.on_config(cfg)
                     self.cfg = cfg
                     self.log.info("revision %d: %s applied live", revision, ", ".join(live))
+            if whole and not at_start:
+                self.pending_restart = later
+            elif not at_start:
+                self.pending_restart += [s for s in later if s not in self.pending_restart]
             self.config_revision = revision
+            self.refused_revision = -1
 
     def on_config(self, cfg: PlatformConfig) -> None:
         """Apply a validated new config live (subclasses; the default has nothing to do)."""
@@ -296,6 +309,7 @@ class Stage:
         status = {"stage": self.name, "platform_id": self.pid, "pid": os.getpid(), "rate_hz": self.rate_hz,
                   "latency_us": self.latency.summary(), "counters": dict(self.counters),
                   "last_errors": list(self.errors), "config_revision": self.config_revision,
+                  "refused_revision": self.refused_revision if self.refused_revision >= 0 else None,
                   "estop": self.estop, "pending_restart": sorted(set(self.pending_restart)),
                   "uptime_s": now - self.started, **self.extra_status()}
         try:

@@ -259,4 +259,9 @@ def test_put_of_the_whole_config_is_one_revision_or_nothing(api):
     while len(api.published) < 2 and time.monotonic() < deadline:
         time.sleep(0.05)
     assert sorted(m["section"] for m in api.published) == ["rates", "stages"]
-    assert all(m["revision"] == 2 and sorted(m["sections"]) == ["rates", "stages"] for m in api.published)
+    assert all(m["revision"] == 2 and m["config"] == api.store.current.model_dump(mode="json")
+               for m in api.published)
+    # a PUT that changes nothing makes no revision
+    r = api.client.put("/api/v1/config", json=both, headers={**AUTH, "If-Match": '"2"'})
+    assert r.status_code == 200 and r.json()["revision"] == 2 and r.json()["changed"] == []
+    assert api.store.revision == 2 and len(api.client.get("/api/v1/config/history").json()["history"]) == 2

@@ -84,16 +84,45 @@ def test_a_refused_revision_changes_nothing_and_is_logged_once():
     base = default_config()
     data = base.model_dump(mode="json")
     st = Recorder(base)
-    bad = {"revision": 2, "section": "stages", "value": {**data["stages"], "command_timeout_ms": 2.5},
-           "sections": {"stages": {**data["stages"], "command_timeout_ms": 2.5},
-                        "drives": {**data["drives"], "max_wheel_speed_rad_s": 70.0}}}
+    whole = {**data, "stages": {**data["stages"], "command_timeout_ms": 2.5},
+             "drives": {**data["drives"], "max_wheel_speed_rad_s": 70.0}}
     for s in ("stages", "drives"):
-        st._take_section({**bad, "section": s, "value": bad["sections"][s]}, at_start=False)
-    assert st.applied == [] and st.cfg == base and st.config_revision == 0
+        st._take_section({"revision": 2, "section": s, "value": whole[s], "config": whole}, at_start=False)
+    assert st.applied == [] and st.cfg == base and st.config_revision == 0 and st.refused_revision == 2
     assert len(st.errors) == 1 and "revision 2" in st.errors[0]
-    # a later good revision is taken
+    # a later good revision is taken, and says so
     publish(st, 3, base, changed(base, drives={"max_wheel_speed_rad_s": 70.0}))
-    assert st.config_revision == 3 and st.cfg.drives.max_wheel_speed_rad_s == 70.0
+    assert st.config_revision == 3 and st.cfg.drives.max_wheel_speed_rad_s == 70.0 and st.refused_revision == -1
+
+
+def test_a_stage_that_missed_a_revision_is_brought_to_the_next_one_whole():
+    """r2 (a lower wheel limit) lost on the way; r3 (a tilt gain) arrives: the stage runs
+    r3 as the store has it, r2's change included, never r3's change on top of r1."""
+    base = default_config()
+    r2 = changed(base, drives={"max_wheel_speed_rad_s": 40.0})
+    r3 = changed(r2, cueing={"tilt": {**base.cueing.tilt.model_dump(), "gain": 0.7}})
+    st = Recorder(base)
+    publish(st, 3, r2, r3)  # only r3's messages (they name cueing alone)
+    assert st.cfg == r3 and st.config_revision == 3 and st.cfg.drives.max_wheel_speed_rad_s == 40.0
+    publish(st, 2, base, r2)  # r2 late: older, skipped
+    assert st.cfg == r3 and len(st.applied) == 1
+
+
+def test_a_change_refused_by_a_running_stage_comes_in_once_it_can_and_pending_is_exact():
+    """r2 (1250 Hz: at restart) and r3 (a 2.5 ms watchdog: valid only at 1250 Hz) while the
+    stage runs 1000 Hz: r3's watchdog is not taken live, both are pending; r4 sets the rate
+    back to 1000 Hz and the watchdog to 50 ms: nothing is pending any more."""
+    base = default_config()
+    r2 = changed(base, rates={"control_hz": 1250.0})
+    r3 = changed(r2, stages={"command_timeout_ms": 2.5, "ride_through_ms": 2.5})
+    st = Recorder(base)
+    publish(st, 2, base, r2)
+    assert st.pending_restart == ["rates"] and st.cfg == base
+    publish(st, 3, r2, r3)
+    assert sorted(st.pending_restart) == ["rates", "stages"] and st.cfg == base and st.applied == []
+    assert st.config_revision == 3
+    publish(st, 4, r3, base)
+    assert st.pending_restart == [] and st.cfg == base and st.config_revision == 4
 
 
 def test_an_older_revision_never_overrides_a_newer_one():
@@ -111,5 +140,5 @@ def test_a_message_of_one_section_without_the_set_is_still_taken():
     value = {**base.model_dump(mode="json")["drives"], "max_wheel_speed_rad_s": 70.0}
     st._take_section({"revision": 2, "section": "drives", "value": value}, at_start=False)
     assert st.cfg.drives.max_wheel_speed_rad_s == 70.0 and len(st.applied) == 1
-    with pytest.raises(ValueError, match="sections"):
-        st._take_section({"revision": 3, "sections": [], "section": "drives", "value": value}, at_start=False)
+    with pytest.raises(ValueError, match="config"):
+        st._take_section({"revision": 3, "config": [], "section": "drives", "value": value}, at_start=False)

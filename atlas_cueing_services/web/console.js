@@ -86,7 +86,9 @@ async function refreshStatus() {
     const tr = document.createElement("tr");
     tr.dataset.testid = `stage.${name}`;
     const cells = [name, st.alive ? "up" : "down", st.rate_hz !== undefined && st.rate_hz !== null ? st.rate_hz.toFixed(0) : "",
-      lat, String(state.restarts[name] || 0), st.config_revision ?? "", err];
+      lat, String(state.restarts[name] || 0),
+      `${st.config_revision ?? ""}${st.refused_revision ? ` (refused ${st.refused_revision})` : ""}` +
+      `${(st.pending_restart || []).length ? ` (on restart: ${st.pending_restart.join(", ")})` : ""}`, err];
     cells.forEach((c, i) => {
       const td = document.createElement("td");
       td.textContent = c;
@@ -469,11 +471,17 @@ function showErrors(detail) {
 $("config-form").addEventListener("submit", async (ev) => {
   ev.preventDefault();
   clearErrors(); $("form-msg").textContent = "validating...";
-  const candidate = structuredClone(state.config);
+  // the operator's edits (fields that differ from what the form showed) on the config as the
+  // server has it: a field nobody touched never writes back an old value
+  const edits = [];
   for (const fd of state.fields) {
     const el = document.querySelector(`[data-testid="config.${CSS.escape(fd.path)}"]`);
-    if (el) setPath(candidate, fd.path, inputValue(fd, el));
+    if (!el) continue;
+    const v = inputValue(fd, el);
+    if (JSON.stringify(v) !== JSON.stringify(fd.value)) edits.push([fd.path, v]);
   }
+  const candidate = structuredClone(state.config);
+  for (const [path, v] of edits) setPath(candidate, path, v);
   // the whole candidate is validated first (config model and envelope): a refusal changes nothing
   const v = await fetch("/api/v1/config/validate", { method: "POST", headers: { "Content-Type": "application/json" },
     body: JSON.stringify({ config: candidate }) });
@@ -488,6 +496,17 @@ $("config-form").addEventListener("submit", async (ev) => {
   // one write of the whole config: one revision, or nothing changed (never half a form)
   try {
     const r = await write("PUT", "/api/v1/config", candidate, { "If-Match": `"${state.revision}"` });
+    if (r.status === 412) {  // changed meanwhile: show the config as it is now, the edits kept on it
+      await loadConfig(true);
+      for (const [path, v] of edits) {
+        const fd = state.fields.find((f) => f.path === path);
+        const el = document.querySelector(`[data-testid="config.${CSS.escape(path)}"]`);
+        if (fd && el) showValue({ ...fd, value: v }, el);
+      }
+      $("form-msg").textContent = `not applied: the config changed meanwhile (now revision ${state.revision}); ` +
+        "the form shows it with your edits: apply again";
+      return;
+    }
     if (r.status !== 200) {
       showErrors(r.data && r.data.detail);
       $("form-msg").textContent = `refused (HTTP ${r.status}): nothing changed`;
