@@ -323,7 +323,8 @@ class StagesConfig(_Model):
     #: CPUs the control path's threads (those of ``realtime_priority``) are pinned to, e.g.
     #: [1] to keep them off the core that takes the machine's interrupts; empty: no pinning
     #: (the default: on a two-core machine the scheduler's choice did as well). A CPU the
-    #: process may not use is said once in the log, and the threads stay unpinned.
+    #: process may not use is said once in the log, and the threads stay unpinned. Taken
+    #: when a stage starts (as ``nice`` and ``realtime_priority``).
     cpu_affinity: list[Annotated[int, Field(ge=0, le=1023)]] = Field(default_factory=list, max_length=64)
     #: ``run``: cueing and the drive side as two processes (split: the drive side's
     #: watchdog brakes when cueing stalls or dies; the drive side may be on its own host)

@@ -29,6 +29,7 @@ exact inverse kinematics omega = G Omega.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import json
 import math
 import threading
@@ -127,7 +128,9 @@ def design(cfg: PlatformConfig) -> WashoutDesign:
             _DESIGNS[key] = d
             while len(_DESIGNS) > _DESIGNS_MAX:
                 _DESIGNS.popitem(last=False)
-    return WashoutDesign(dt=d.dt, filters=dict(d.filters), fb=d.fb.copy(), fa=d.fa.copy(), prm=d.prm.copy())
+    return WashoutDesign(dt=d.dt, filters={k: dataclasses.replace(f, b=f.b.copy(), a=f.a.copy())
+                                           for k, f in d.filters.items()},
+                         fb=d.fb.copy(), fa=d.fa.copy(), prm=d.prm.copy())
 
 
 def _design(cfg: PlatformConfig) -> WashoutDesign:

@@ -338,7 +338,7 @@ class Stage:
         from now on, and the liveliness token (alive means ready)."""
         raise_priority(self.cfg.stages.nice, self.log, self.cfg.stages.realtime_priority if self.realtime else 0,
                        [t.native_id for t in self.stream_threads if t.native_id is not None],
-                       self.cfg.stages.cpu_affinity)
+                       self.cfg.stages.cpu_affinity if self.realtime else None)
         self.log.info("started (platform %s, pid %d)", self.pid, os.getpid())
         quiet_collector()
         with self.cfg_lock:
@@ -404,7 +404,7 @@ def raise_priority(nice: int, log: logging.Logger, realtime: int = 0, control_th
 
     A process started from such a thread inherits SCHED_RR: the control stages start none
     (the bench starts its CPU hogs at normal priority explicitly). ``cpus``: the CPUs the
-    control path's threads are pinned to (``stages.cpu_affinity``; only with ``realtime``).
+    control path's threads (the same ones) are pinned to (``stages.cpu_affinity``).
 
     The stages sleep between ticks, so this only decides who runs first when a message
     arrives: measured here beside a CPU hog per core, a 1 ms sleep woke p99.9 839 us late
@@ -433,27 +433,34 @@ def raise_priority(nice: int, log: logging.Logger, realtime: int = 0, control_th
         except OSError as err:
             log.info("could not get SCHED_RR priority %d (%s): normal scheduling at nice %d", realtime,
                      err.strerror, in_force)
-        if cpus:
-            pin_threads(sorted(tids), cpus, log)
+    if cpus:
+        tids = {threading.get_native_id(), *(control_threads or [])}
+        tids |= {t for t in _threads() if _thread_name(t).startswith(ZENOH_THREADS)}
+        pin_threads(sorted(tids), cpus, log)
 
 
 def pin_threads(tids: list[int], cpus: list[int], log: logging.Logger) -> bool:
-    """Pin each thread of ``tids`` (native ids) to ``cpus``; a CPU this process may not use
-    (or the right to pin missing) is said once, and the threads stay as they were."""
-    allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set()
-    missing = sorted(set(cpus) - allowed)
-    if not hasattr(os, "sched_setaffinity") or missing:
-        log.info("could not pin the control path to CPUs %s (%s): left to the scheduler", cpus,
-                 f"CPUs {missing} not available to this process (it may use {sorted(allowed)})" if missing
-                 else "no CPU affinity on this system")
+    """Pin each thread of ``tids`` (native ids) to ``cpus`` (an isolated CPU, outside the
+    default mask, included); when that is refused (a CPU that does not exist or may not be
+    used, no right to), it is said once and the threads pinned so far are put back."""
+    if not hasattr(os, "sched_setaffinity"):
+        log.info("could not pin the control path to CPUs %s (no CPU affinity on this system)", cpus)
         return False
+    done: list[tuple[int, set[int]]] = []
     try:
         for tid in tids:
             try:
+                before = os.sched_getaffinity(tid)
                 os.sched_setaffinity(tid, set(cpus))
-            except ProcessLookupError:
+                done.append((tid, before))
+            except ProcessLookupError:  # a thread that has ended since
                 pass
     except OSError as err:
+        for tid, before in done:
+            try:
+                os.sched_setaffinity(tid, before)
+            except OSError:
+                pass
         log.info("could not pin the control path to CPUs %s (%s): left to the scheduler", cpus, err.strerror)
         return False
     log.info("control path pinned to CPUs %s", cpus)

@@ -97,8 +97,8 @@ def test_the_control_path_is_pinned_to_the_cpus_asked_for_or_says_why_not(caplog
             assert pin_threads([tid], [one], log)
             assert os.sched_getaffinity(0) == {one}
             os.sched_setaffinity(0, before)
-            assert not pin_threads([tid], [1023], log)
+            assert not pin_threads([tid], [1023], log)  # no such CPU here
         assert os.sched_getaffinity(0) == before
-        assert "not available to this process" in caplog.text and "pinned to CPUs" in caplog.text
+        assert "could not pin" in caplog.text and "pinned to CPUs" in caplog.text
     finally:
         os.sched_setaffinity(0, before)

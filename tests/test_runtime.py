@@ -549,3 +549,26 @@ def test_a_nan_handed_over_in_process_is_refused_wherever_it_sits(field):
     assert r.drv.on_command(bad, r.now, 0) is None
     assert r.drv.counters["invalid_commands"] == 1 and len(r.out) == n
     assert np.isfinite(r.drv.s.p).all() and np.isfinite(r.drv.s.Omega).all()
+
+
+@pytest.mark.parametrize("change", [
+    {"horizon": (0.0,) * 119}, {"t_s": math.nan}, {"horizon_step_s": math.nan}, {"horizon_t0_s": math.inf},
+    {"q_WC": (math.nan, 0.0, 0.0, 0.0)}, {"q_WC": (1.0, 0.0, 0.0)}, {"p": ()}, {"v": (0.0, 0.0)},
+])
+def test_a_malformed_command_handed_over_in_process_is_refused_not_followed(change):
+    """Shapes and times too (no decoder checked them): refused as invalid, the plan of the
+    last good command kept, and the watchdog rides and brakes as ever."""
+    import dataclasses
+
+    r = Rig()
+    r.fly(maneuver("coordinated_turn", duration_s=2.0))
+    cmd = r.motion[-1]
+    header = dataclasses.replace(cmd.header, seq=cmd.header.seq + 1)
+    bad = dataclasses.replace(cmd, **change, header=header)
+    assert r.drv.on_command(bad, r.now, 0) is None and r.drv.counters["invalid_commands"] == 1
+    for _ in range(200):  # cueing silent: ride through on the last good plan, then brake and hold
+        a = r.drv.watchdog(r.now, 0)
+        if a is not None:
+            r.out.append(a)
+        r.now += DT
+    assert r.out[-1].flags & F_HELD and np.isfinite(r.actuators()).all()

@@ -44,6 +44,7 @@ from ..messages import (
     F_LIMITED,
     F_RIDE_THROUGH,
     F_WHEEL_LIMITED,
+    HORIZON_NODE,
     HORIZON_NODES,
     ActuatorCommand,
     DecodeError,
@@ -147,6 +148,10 @@ class DriveLimits:
         #: the sphere's limits in ``drive_tick.SPHERE_LIMITS`` order
         self.s_lim = np.array([self.sphere_rate, self.sphere_accel, self.sphere_jerk, self.wheel_speed,
                                self.wheel_accel])
+
+
+#: Values in a command's horizon: its nodes of (p, v, a, Omega, Omega_dot).
+HORIZON_SIZE = HORIZON_NODES * HORIZON_NODE.size
 
 
 def _beyond(values: tuple) -> bool:
@@ -282,7 +287,15 @@ class DriveController:
             return f"motion command of platform {cmd.header.platform_id!r}"
         if len(cmd.wheels) != self.lim.G.shape[0]:
             return f"{len(cmd.wheels)} wheel speeds for a {self.lim.G.shape[0]}-wheel platform"
-        if abs(sum(c * c for c in cmd.q_WC) - 1.0) > 1e-6:
+        # the shapes and the times (a command handed over in-process is not decoded: checked here)
+        if not (len(cmd.p) == len(cmd.v) == len(cmd.a) == len(cmd.Omega) == len(cmd.Omega_dot) == 3
+                and len(cmd.q_WC) == 4):
+            return "p, v, a, Omega, Omega_dot of 3 values and q_WC of 4 expected"
+        if not (math.isfinite(cmd.t_s) and math.isfinite(cmd.horizon_t0_s) and math.isfinite(cmd.horizon_step_s)):
+            return "control or horizon time not finite"
+        if cmd.horizon_step_s > 0.0 and len(cmd.horizon) != HORIZON_SIZE:
+            return f"a horizon of {len(cmd.horizon)} values, not {HORIZON_SIZE}"
+        if not abs(sum(c * c for c in cmd.q_WC) - 1.0) <= 1e-6:
             return "attitude quaternion not of unit norm"
         # beyond any machine by orders of magnitude: not a command but a fault (and the
         # arithmetic of following it could overflow)
