@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from atlas_cueing.config import default_config
-from atlas_cueing.engine import CueingEngine
+from atlas_cueing.engine import CueingEngine, replay
 from atlas_cueing.maneuvers import MANEUVERS, maneuver
 
 DT = 1e-3
@@ -146,10 +146,12 @@ def test_a_retune_to_a_different_config_stays_bounded_and_converges_to_the_new_d
     for name in ("aileron_roll", "surge_step", "loop", "coordinated_turn", "negative_g"):
         rec = maneuver(name, duration_s=40.0)
         rows = np.array(stream(cfg, rec, {3000: new}))
-        ref_new = np.array(stream(new, rec))
-        assert np.isfinite(rows).all()
+        # the runs that never retune by the batch replay (another code path; it equals the
+        # streaming engine to 1e-9: tests/test_cueing.py::test_streaming_equals_batch)
+        ref_new = replay(new, rec)[:len(rows), 1:]
+        assert np.isfinite(rows).all() and ref_new.shape == rows.shape
         assert np.all(np.abs(rows[:, 0:3]) <= np.array(lim.position_m) * (1 + 1e-9))
-        ref_old = np.array(stream(cfg, rec))
+        ref_old = replay(cfg, rec)[:len(rows), 1:]
         peak = max(np.abs(ref_new[:, 13:16]).max(), np.abs(ref_old[:, 13:16]).max())
         assert np.abs(rows[:, 13:16]).max() <= 1.5 * peak + 0.05, name  # no worse than either design
         if name in ("coordinated_turn", "negative_g"):
