@@ -26,7 +26,7 @@ def test_a_20_ms_stall_of_cueing_is_invisible_at_the_drives(tmp_path):
     cfg, cfg_path = make_config(tmp_path, pid, stages={"control_process": "split"})
     csv_path = write_maneuver(tmp_path, "coordinated_turn", 14.0)
     mesh = Mesh(4, cfg_path, tmp_path)
-    stalls: list[tuple[float, float]] = []  # (SIGSTOP, SIGCONT) monotonic times
+    stalls: list[tuple[float, float]] = []  # (SIGSTOP, SIGCONT) wall-clock times [s]
     try:
         mesh.serve("kinematics")
         cueing = mesh.serve("cueing")
@@ -38,11 +38,11 @@ def test_a_20_ms_stall_of_cueing_is_invisible_at_the_drives(tmp_path):
         # stalls of 20 ms until five of them were no longer than 30 ms (a loaded machine can
         # keep the process stopped longer than asked; those do not count)
         for _ in range(40):
-            t0 = time.monotonic()
+            t0 = time.time()
             os.kill(cueing.pid, signal.SIGSTOP)
             time.sleep(0.02)
             os.kill(cueing.pid, signal.SIGCONT)
-            stalls.append((t0, time.monotonic()))
+            stalls.append((t0, time.time()))
             if sum(b - a <= 0.030 for a, b in stalls) >= 5:
                 break
             time.sleep(0.3)
@@ -57,8 +57,10 @@ def test_a_20_ms_stall_of_cueing_is_invisible_at_the_drives(tmp_path):
     judged = [(a, b) for a, b in stalls if b - a <= 0.030]
     assert len(judged) >= 5, stalls
     for a, b in judged:
-        # what the drives were sent from the stop to 200 ms after the stall
-        window = [m for t, m in act if a <= t <= b + 0.2]
+        # what the drives were sent from the stop to 200 ms after the stall, by the drive
+        # side's own stamps (when this process received them depends on its scheduling: it
+        # runs behind the stages' real-time priority, and a run got 21 of them in the window)
+        window = [m for _t, m in act if a <= m.header.stamp_ns * 1e-9 <= b + 0.2]
         assert len(window) >= 150, (len(window), b - a)  # commands kept coming, at the control rate
         assert not any(m.flags & F_HELD for m in window), (b - a, mesh.log_text())
     assert counters["ride_throughs"] >= 1
