@@ -29,6 +29,7 @@ import os
 import secrets
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -405,6 +406,17 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
             body.update(section=section, value=new.model_dump(mode="json")[section])
         return JSONResponse(body, headers=etag(revision))
 
+    def commit(change: Callable[[], int], section: str | None = None) -> JSONResponse:
+        """A change of the store (it returns the new revision) under its lock: published and
+        answered, or refused with nothing changed."""
+        with store.lock:
+            old = store.current
+            try:
+                n = change()
+            except ChangeRefusedError as err:
+                return refused(err)
+            return change_response(n, section, old)
+
     envelope = store.envelope.model_dump(mode="json")
 
     @app.get("/healthz")
@@ -423,13 +435,7 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
     def put_config(body: Annotated[Any, Body()],
                    if_match: IfMatch = None) -> JSONResponse:  # type: ignore[assignment]
         """Replace the whole config at once (the console's form): one revision, or nothing."""
-        with store.lock:
-            old = store.current
-            try:
-                n = store.replace(body, parse_if_match(if_match))
-            except ChangeRefusedError as err:
-                return refused(err)
-            return change_response(n, None, old)
+        return commit(lambda: store.replace(body, parse_if_match(if_match)))
 
     @app.get("/api/v1/envelope")
     def get_envelope() -> dict:
@@ -460,13 +466,7 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
     @app.post("/api/v1/config/rollback/{revision}", dependencies=auth,
               responses=errors(400, 401, 403, 404, 412, 413, 422))
     def rollback(revision: int, if_match: IfMatch = None) -> JSONResponse:  # type: ignore[assignment]
-        with store.lock:
-            old = store.current
-            try:
-                n = store.rollback(revision, parse_if_match(if_match))
-            except ChangeRefusedError as err:
-                return refused(err)
-            return change_response(n, None, old)
+        return commit(lambda: store.rollback(revision, parse_if_match(if_match)))
 
     @app.get(SECTION_PATH, responses=errors(404, 422))
     def get_section(section: Section) -> JSONResponse:
@@ -478,13 +478,7 @@ def create_app(store: ConfigStore, bus: Bus, token: str) -> FastAPI:
                                 headers=etag(store.revision))
 
     def write(section: str, body: Any, patch: bool, if_match: str | None) -> JSONResponse:
-        with store.lock:
-            old = store.current
-            try:
-                n = store.apply(section, body, patch, parse_if_match(if_match))
-            except ChangeRefusedError as err:
-                return refused(err)
-            return change_response(n, section, old)
+        return commit(lambda: store.apply(section, body, patch, parse_if_match(if_match)), section)
 
     write_errors = errors(400, 401, 403, 404, 412, 413, 422)
 
