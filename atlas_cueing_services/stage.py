@@ -421,11 +421,10 @@ def raise_priority(nice: int, log: logging.Logger, realtime: int = 0, control_th
             in_force = nice
         except OSError as err:
             log.info("could not raise priority to nice %d (%s): running at normal priority", nice, err.strerror)
+    tids = _control_path_threads(control_threads) if realtime > 0 or cpus else []
     if realtime > 0 and hasattr(os, "sched_setscheduler"):
-        tids = {threading.get_native_id(), *(control_threads or [])}
-        tids |= {t for t in _threads() if _thread_name(t).startswith(ZENOH_THREADS)}
         try:
-            for tid in sorted(tids):
+            for tid in tids:
                 try:
                     os.sched_setscheduler(tid, os.SCHED_RR, os.sched_param(realtime))
                 except ProcessLookupError:
@@ -434,9 +433,15 @@ def raise_priority(nice: int, log: logging.Logger, realtime: int = 0, control_th
             log.info("could not get SCHED_RR priority %d (%s): normal scheduling at nice %d", realtime,
                      err.strerror, in_force)
     if cpus:
-        tids = {threading.get_native_id(), *(control_threads or [])}
-        tids |= {t for t in _threads() if _thread_name(t).startswith(ZENOH_THREADS)}
-        pin_threads(sorted(tids), cpus, log)
+        pin_threads(tids, cpus, log)
+
+
+def _control_path_threads(control_threads: list[int] | None) -> list[int]:
+    """Native ids of the control path: the calling thread, ``control_threads`` and zenoh's
+    runtime threads."""
+    tids = {threading.get_native_id(), *(control_threads or [])}
+    tids |= {t for t in _threads() if _thread_name(t).startswith(ZENOH_THREADS)}
+    return sorted(tids)
 
 
 def pin_threads(tids: list[int], cpus: list[int], log: logging.Logger) -> bool:

@@ -390,10 +390,11 @@ class DriveController:
     def _take_plan(self, cmd: MotionCommand) -> None:
         """The command's setpoint and the part of its horizon after it, as the plan (made
         when a tick first rides on it: :meth:`_make_plan`)."""
-        ahead = self.ride_through_s > 0 and cmd.horizon_step_s > 0.0 and _horizon_end(cmd) > cmd.t_s + 1e-9
+        end = _horizon_end(cmd)
+        ahead = self.ride_through_s > 0 and cmd.horizon_step_s > 0.0 and end > cmd.t_s + 1e-9
         self._plan_cmd = cmd
         self.plan_n = 1 + ahead  # 2: at least one row ahead (the count is known once it is made)
-        self._plan_end = _horizon_end(cmd) if ahead else cmd.t_s
+        self._plan_end = end if ahead else cmd.t_s
         self._plan_meta = (cmd.flags & ~(F_HELD | F_RIDE_THROUGH), cmd.source_seq, cmd.source_stamp_ns)
 
     def _make_plan(self) -> None:
