@@ -10,6 +10,7 @@ import numpy as np
 from .config import PlatformConfig
 from .engine import CueingEngine, VehicleRecording, replay_chunks
 from .maneuvers import MANEUVERS, maneuver
+from .mpc import MpcSolver, PlanRequest, PlanResult
 
 
 def _mixed_recording(minutes: float = 10.0) -> VehicleRecording:
@@ -62,6 +63,65 @@ def bench_batch(cfg: PlatformConfig) -> float:
     return best
 
 
+class _DeferredSolver:
+    """The mpc mode's solver as a live stage runs it (apart from the tick), timed apart."""
+
+    def __init__(self) -> None:
+        self._cls = MpcSolver
+        self.solver: MpcSolver | None = None
+        self.req: PlanRequest | None = None
+        self.result: PlanResult | None = None
+        self.plan_s: list[float] = []
+
+    def submit(self, d, req: PlanRequest) -> None:
+        if self.solver is None or self.solver.d is not d:
+            self.solver = self._cls(d)
+        self.req = req
+
+    def work(self) -> None:
+        if self.req is not None and self.solver is not None:
+            t0 = time.perf_counter()
+            self.result = self.solver.solve(self.req)
+            self.plan_s.append(time.perf_counter() - t0)
+            self.req = None
+
+    def take(self, apply_k: int):
+        r, self.result = self.result, None
+        return r if r is not None and r.apply_k == apply_k else None
+
+
+def bench_mpc(cfg: PlatformConfig, n: int = 20000) -> dict:
+    """The mpc mode on a coordinated turn: the control thread's tick (the plan followed,
+    and every solve period the request made: the ticks run ahead to the plan's start) and,
+    apart, each plan (the nominal run ahead and the OSQP solve, a worker's job live)."""
+    c = cfg.model_copy(deep=True)
+    c.cueing.mode = "mpc"
+    rec = maneuver("coordinated_turn")
+    solver = _DeferredSolver()
+    eng = CueingEngine(c, mpc_solver=solver)
+    times = np.empty(n)
+    j = 0
+    pc = time.perf_counter_ns
+    for k in range(n):
+        tau = k * eng.dt
+        while j < len(rec) and rec.t[j] <= tau:
+            eng.push(rec.t[j], rec.f_B[j], rec.w_B[j], rec.q_NB[j])
+            j += 1
+        t0 = pc()
+        eng.tick(tau)
+        times[k] = pc() - t0
+        solver.work()
+    times = times[100:] / 1000.0
+    plan = np.array(solver.plan_s[5:]) * 1e3
+    assert eng.mpc is not None
+    return {"tick_us": {"p50": float(np.percentile(times, 50)), "p99": float(np.percentile(times, 99)),
+                        "max": float(times.max())},
+            "plan_ms": {"p50": float(np.percentile(plan, 50)), "p99": float(np.percentile(plan, 99)),
+                        "max": float(plan.max())},
+            "solves_per_s": 1.0 / c.cueing.mpc.solve_every_s,
+            "counters": dict(eng.mpc.counters)}
+
+
 def run_bench(cfg: PlatformConfig) -> dict:
     """The in-process figures (the pipeline's come from the service shells)."""
-    return {"tick_us": bench_tick(cfg), "batch_ticks_per_s": bench_batch(cfg)}
+    return {"tick_us": bench_tick(cfg), "batch_ticks_per_s": bench_batch(cfg), "mpc": bench_mpc(cfg)}

@@ -150,7 +150,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def add_commands(sub: argparse._SubParsersAction) -> None:
     from .maneuvers import MANEUVERS
 
-    modes = ["classical", "unlimited", "attitude"]
+    modes = ["classical", "unlimited", "attitude", "mpc"]
     r = sub.add_parser("replay", help="vehicle CSV -> motion commands CSV at the control rate")
     r.add_argument("vehicle", help="vehicle CSV (t, fx, fy, fz, p, q, r[, phi, theta, psi])")
     r.add_argument("--config", help="platform YAML (default: the embedded default)")
@@ -158,7 +158,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--mode", choices=modes, help="override cueing.mode")
     r.set_defaults(func=cmd_replay)
 
-    e = sub.add_parser("evaluate", help="run all three modes; metrics JSON and perception plots")
+    e = sub.add_parser("evaluate", help="run every mode; metrics JSON and perception plots")
     e.add_argument("vehicle")
     e.add_argument("--config")
     e.add_argument("--out", required=True, help="output directory")

@@ -148,8 +148,54 @@ class RotationalWashout(_Model):
     hp_zeta: PositiveVec3 = Field(default_factory=lambda: [1.0, 1.0, 1.0])
 
 
+class MpcWeights(_Model):
+    """Weights of the MPC's cost, per unit squared at every node of the horizon. The
+    defaults put an error at the perception threshold (0.17 m/s^2, 2 deg/s) at about 1."""
+
+    specific_force: float = Field(default=35.0, ge=0, description="perceived specific-force error [1/(m/s^2)^2]")
+    rotation: float = Field(default=800.0, ge=0, description="perceived rotation of the tilt [1/(rad/s)^2]")
+    position: float = Field(default=0.5, ge=0, description="gantry away from home, as a fraction of the stroke "
+                                                          "(the washout)")
+    velocity: float = Field(default=0.5, ge=0, description="gantry velocity, as a fraction of its limit")
+    jerk: float = Field(default=1e-4, gt=0, description="gantry jerk [1/(m/s^3)^2]")
+    tilt_acceleration: float = Field(default=1.0, gt=0, description="tilt acceleration [1/(rad/s^2)^2]")
+    terminal: float = Field(default=1.0, ge=0, description="factor on the cost to go beyond the horizon (the "
+                                                           "Riccati solution of bringing the gantry home)")
+
+
+class MpcConfig(_Model):
+    """``cueing.mode: mpc``: a model-predictive planner of the gantry and the tilt.
+
+    Every ``solve_every_s`` a QP (OSQP) over ``steps`` steps of ``step_s`` plans the gantry's
+    jerk per axis of W and the cockpit's tilt acceleration about W's horizontal axes, with
+    the otolith and canal models in the prediction and the gantry and tilt limits as
+    constraints (docs/cueing.md, "The MPC mode"); its times are taken in whole control
+    periods (rounded, at least one). The plan made from the state of tick k is
+    followed from tick k + ``latency_s``; one not ready then is dropped. The rotational
+    onsets and the yaw about the vertical are the unlimited mode's. No plan for
+    ``max_plan_age_s``, or a cockpit tilted beyond ``max_tilt_deg`` (where the planner's
+    small-tilt model no longer holds): the unlimited filter mode takes over, blended in
+    over ``fallback_blend_s`` (the tilt) and ``fallback_decay_s`` (the gantry), and the planner
+    takes back from where they are."""
+
+    step_s: float = Field(default=0.1, ge=0.01, le=0.5, description="step of the horizon [s]")
+    steps: int = Field(default=15, ge=3, le=60)
+    solve_every_s: float = Field(default=0.02, gt=0, le=0.5, description="[s]")
+    latency_s: float = Field(default=0.01, gt=0, le=0.1, description="[s]")
+    max_plan_age_s: float = Field(default=0.06, gt=0, le=2.0, description="[s]")
+    fallback_blend_s: float = Field(default=0.5, ge=0.05, le=10.0, description="the tilt rate's blend [s]")
+    fallback_decay_s: float = Field(default=1.0, ge=0.1, le=10.0,
+                                    description="time constant [s] of the gantry's return from the plan to the filters")
+    max_tilt_deg: float = Field(default=45.0, gt=0, le=80.0)
+    #: The planner keeps the gantry within this fraction of each limit (position, velocity,
+    #: acceleration, jerk); the workspace manager enforces the limits themselves.
+    limit_fraction: float = Field(default=0.85, gt=0, le=1.0)
+    tilt_acceleration_limit_deg_s2: float = Field(default=20.0, gt=0, le=1000.0)
+    weights: MpcWeights = Field(default_factory=MpcWeights)
+
+
 class CueingConfig(_Model):
-    mode: Literal["classical", "unlimited", "attitude"] = "unlimited"
+    mode: Literal["classical", "unlimited", "attitude", "mpc"] = "unlimited"
     translational: TranslationalWashout = Field(default_factory=TranslationalWashout)
     tilt: TiltCoordination = Field(default_factory=TiltCoordination)
     rotational: RotationalWashout = Field(default_factory=RotationalWashout)
@@ -159,6 +205,7 @@ class CueingConfig(_Model):
     #: A live retune blends each changed filter's output from the old design to the new
     #: over this time [s] (smoothstep; no step, no ringing).
     retune_blend_s: float = Field(default=1.0, ge=0.05, le=10.0)
+    mpc: MpcConfig = Field(default_factory=MpcConfig)
 
 
 class ConditioningConfig(_Model):
@@ -379,6 +426,17 @@ class PlatformConfig(_Model):
                 f"stages.command_timeout_ms: {self.stages.command_timeout_ms:g} ms is less than three control "
                 f"periods ({3 * period_ms:g} ms at rates.control_hz={self.rates.control_hz:g}): one late command "
                 "would brake the drives")
+        return self
+
+    @model_validator(mode="after")
+    def _mpc_timing(self) -> PlatformConfig:
+        m = self.cueing.mpc
+        if m.latency_s >= m.solve_every_s:
+            raise ValueError(f"cueing.mpc.latency_s: {m.latency_s:g} s must be shorter than solve_every_s "
+                             f"({m.solve_every_s:g} s): a plan is followed before the next is made")
+        if m.max_plan_age_s < m.solve_every_s + m.latency_s:
+            raise ValueError(f"cueing.mpc.max_plan_age_s: {m.max_plan_age_s:g} s is shorter than a solve period "
+                             "and its latency: every plan would be too old")
         return self
 
     @model_validator(mode="after")

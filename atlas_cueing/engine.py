@@ -16,6 +16,7 @@ from .conditioning import SEG_T, InputConditioner, condition_all, noise_vectors,
 from .config import PlatformConfig
 from .jit import compiled
 from .kinematics import geometry_from_config
+from .mpc import MpcDesign, MpcDriver, SyncSolver, design_mpc
 from .washout import (
     ATTITUDE,
     C_A,
@@ -24,6 +25,7 @@ from .washout import (
     C_P,
     C_WHEELS,
     INIT_RUNNING,
+    N_PLAN,
     N_STATE,
     P_MODE,
     S_BLEND,
@@ -56,15 +58,23 @@ class VehicleRecording:
 
 @compiled
 def _tick(seg: np.ndarray, tau: float, u: np.ndarray, st: np.ndarray, fb: np.ndarray, fa: np.ndarray,
-          fz: np.ndarray, prm: np.ndarray, G: np.ndarray, out: np.ndarray) -> None:
+          fz: np.ndarray, prm: np.ndarray, G: np.ndarray, pl: np.ndarray, out: np.ndarray) -> None:
     sample_segment(seg, tau, u, prm[P_MODE] == ATTITUDE)
-    washout_tick(u[0:3], u[3:6], u[6:10], st, fb, fa, fz, prm, G, out)
+    washout_tick(u[0:3], u[3:6], u[6:10], st, fb, fa, fz, prm, G, pl, out)
+
+
+@compiled
+def _ahead(seg: np.ndarray, tau: float, dt: float, n: int, u: np.ndarray, st: np.ndarray, fb: np.ndarray,
+           fa: np.ndarray, fz: np.ndarray, prm: np.ndarray, G: np.ndarray, pl: np.ndarray, row: np.ndarray) -> None:
+    """n ticks from tau [s] on the input segment in force, on st and fz (pass copies)."""
+    for k in range(n):
+        _tick(seg, tau + k * dt, u, st, fb, fa, fz, prm, G, pl, row)
 
 
 @compiled
 def _predict(seg: np.ndarray, tau: float, dt: float, step: int, u: np.ndarray, st: np.ndarray, fb: np.ndarray,
-             fa: np.ndarray, fz: np.ndarray, prm: np.ndarray, G: np.ndarray, st_w: np.ndarray, fz_w: np.ndarray,
-             row: np.ndarray, nodes: np.ndarray) -> None:
+             fa: np.ndarray, fz: np.ndarray, prm: np.ndarray, G: np.ndarray, pl: np.ndarray, st_w: np.ndarray,
+             fz_w: np.ndarray, row: np.ndarray, nodes: np.ndarray) -> None:
     """The horizon: nodes[k] = (p, v, a, Omega, Omega_dot) that the tick at
     tau + (k + 1) step dt will command if no new input comes (the ticks run ahead on the
     input segment in force, as the live ticks would), on copies of the state: ``st`` and
@@ -73,14 +83,14 @@ def _predict(seg: np.ndarray, tau: float, dt: float, step: int, u: np.ndarray, s
     fz_w[:, :] = fz
     for k in range(nodes.shape[0]):
         for j in range(step):
-            _tick(seg, tau + (k * step + j + 1) * dt, u, st_w, fb, fa, fz_w, prm, G, row)
+            _tick(seg, tau + (k * step + j + 1) * dt, u, st_w, fb, fa, fz_w, prm, G, pl, row)
         nodes[k, 0:C_A + 3 - C_P] = row[C_P:C_A + 3]
         nodes[k, C_A + 3 - C_P:] = row[C_OM:C_OMD + 3]
 
 
 @compiled
 def _run(segs: np.ndarray, j: int, t0: float, k0: int, dt: float, st: np.ndarray, fb: np.ndarray,
-         fa: np.ndarray, fz: np.ndarray, prm: np.ndarray, G: np.ndarray, out: np.ndarray) -> int:
+         fa: np.ndarray, fz: np.ndarray, prm: np.ndarray, G: np.ndarray, pl: np.ndarray, out: np.ndarray) -> int:
     """Ticks k0 .. k0 + len(out) - 1 at tau = t0 + k dt into ``out`` (t, command row).
 
     j: index of the segment in force; returns the index in force after the last tick.
@@ -92,7 +102,7 @@ def _run(segs: np.ndarray, j: int, t0: float, k0: int, dt: float, st: np.ndarray
         while j + 1 < m and segs[j + 1, SEG_T] <= tau + 1e-12:
             j += 1
         out[k, 0] = tau
-        _tick(segs[j], tau, u, st, fb, fa, fz, prm, G, out[k, 1:])
+        _tick(segs[j], tau, u, st, fb, fa, fz, prm, G, pl, out[k, 1:])
     return j
 
 
@@ -105,6 +115,7 @@ class PreparedConfig:
     cfg: PlatformConfig
     design: WashoutDesign
     G: np.ndarray
+    mpc: MpcDesign | None = None  # the planner's QP, in the mpc mode
 
 
 class CueingEngine:
@@ -114,7 +125,8 @@ class CueingEngine:
     live retune) the one before it (``washout.retune``).
     """
 
-    def __init__(self, cfg: PlatformConfig, prepared: PreparedConfig | None = None) -> None:
+    def __init__(self, cfg: PlatformConfig, prepared: PreparedConfig | None = None,
+                 mpc_solver: object | None = None) -> None:
         p = self.prepare(cfg) if prepared is None else prepared
         self.cfg = cfg
         self.design: WashoutDesign = p.design
@@ -123,6 +135,11 @@ class CueingEngine:
         self.n_out = C_WHEELS + self.G.shape[0]
         self.pending: PreparedConfig | None = None
         self.retunes = 0
+        #: how the mpc mode's plans are solved: ``submit(design, request)``, ``take(apply_k)``
+        #: (default: at once, ``mpc.SyncSolver``; a live stage passes a worker's)
+        self.mpc_solver = mpc_solver
+        self.mpc: MpcDriver | None = None
+        self._mpc_design = p.mpc
         self.reset()
 
     def reset(self) -> None:
@@ -137,6 +154,45 @@ class CueingEngine:
         # scratch of predict(): preallocated, nothing allocated on the control path
         self._u_w = np.empty(10)
         self._st_w, self._fz_w, self._row_w = np.empty_like(self.st), np.empty_like(self.fz), np.empty_like(self.out)
+        self.pl = np.zeros(N_PLAN)
+        self._start_mpc(self._mpc_design)
+
+    def _start_mpc(self, d: MpcDesign | None) -> None:
+        """The planner for the mpc mode (none in the others); a new one starts fallen back
+        (the washout's start does so), its first plan taking over from the filters."""
+        self._mpc_design = d
+        if d is None:
+            self.mpc = None
+            return
+        if self.mpc is not None and self.mpc.design is d:
+            return
+        k = self.mpc.k if self.mpc is not None else 0
+        self.mpc = MpcDriver(d, self.mpc_solver if self.mpc_solver is not None else SyncSolver(), k=k)
+
+    def _mpc_ahead(self, seg: np.ndarray, tau: float):
+        """The planner's look ahead: n ticks from tau [s] on the segment seg, on copies."""
+        def ahead(n: int, st_w: np.ndarray, fz_w: np.ndarray) -> None:
+            _ahead(seg, tau, self.dt, n, self._u_w, st_w, self.fb, self.fa, fz_w, self.design.prm, self.G, self.pl,
+                   self._row_w)
+        return ahead
+
+    def run_mpc(self, segs: np.ndarray, j: int, t0: float, k0: int, out: np.ndarray) -> int:
+        """Batch, mpc mode: ticks k0 .. k0 + len(out) - 1 like ``_run``, the planner acting
+        between compiled runs of the ticks where it has nothing to do (``MpcDriver``)."""
+        m = self.mpc
+        assert m is not None
+        dt, k, end = self.dt, k0, k0 + out.shape[0]
+        f = np.empty(10)
+        while k < end:
+            sample_segment(segs[j], t0 + (k - 1) * dt, f, False)  # the input of the last tick
+            m.before_tick(self.st, self.pl, f[0:3])
+            e = min(end, m.next_event())
+            j = _run(segs, j, t0, k, dt, self.st, self.fb, self.fa, self.fz, self.design.prm, self.G, self.pl,
+                     out[k - k0:e - k0])
+            tau = t0 + e * dt
+            m.advance_to(e, self._mpc_ahead(segs[j], tau), segs[j], tau, dt, self.st, self.fb, self.fa, self.fz)
+            k = e
+        return j
 
     @property
     def has_input(self) -> bool:
@@ -162,8 +218,15 @@ class CueingEngine:
         then wheel speeds); the returned array is reused by the next tick."""
         if self.pending is not None and not self.blending:
             self._swap(self.pending)
+        m = self.mpc
+        if m is not None:
+            m.before_tick(self.st, self.pl, self._u[0:3])
         _tick(self.conditioner.segment, tau, self._u, self.st, self.fb, self.fa, self.fz, self.design.prm, self.G,
-              self.out)
+              self.pl, self.out)
+        if m is not None:
+            seg = self.conditioner.segment
+            m.advance_to(m.k + 1, self._mpc_ahead(seg, tau + self.dt), seg, tau + self.dt, self.dt, self.st, self.fb,
+                         self.fa, self.fz)
         return self.out
 
     def predict(self, tau: float, step: int, nodes: np.ndarray) -> None:
@@ -175,7 +238,7 @@ class CueingEngine:
         if self._row_w.shape != self.out.shape:
             self._row_w = np.empty_like(self.out)
         _predict(self.conditioner.segment, tau, self.dt, step, self._u_w, self.st, self.fb, self.fa, self.fz,
-                 self.design.prm, self.G, self._st_w, self._fz_w, self._row_w, nodes)
+                 self.design.prm, self.G, self.pl, self._st_w, self._fz_w, self._row_w, nodes)
 
     def warm_up(self) -> None:
         """Run every compiled entry point once on a scratch engine, so that nothing compiles
@@ -193,6 +256,16 @@ class CueingEngine:
         scratch.tick(0.03)
         scratch.preset(np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3))
         scratch.tick(0.04)
+        # the mpc mode's planner (a live switch to it must not compile on the control path),
+        # solved at once here: the scratch engine has the default solver
+        m = self.cfg.model_copy(deep=True)
+        m.cueing.mode = "mpc"
+        scratch = CueingEngine(m)
+        d = scratch.mpc
+        assert d is not None
+        for k in range(d.design.solve_ticks + d.design.latency_ticks + 2):
+            scratch.push(k * scratch.dt, np.array([0.0, 0.0, -G0]), np.zeros(3), np.array([1.0, 0.0, 0.0, 0.0]))
+            scratch.tick(k * scratch.dt)
 
     # -- live configuration: prepare off the control path, apply at a tick boundary ---------
 
@@ -200,7 +273,8 @@ class CueingEngine:
     def prepare(cfg: PlatformConfig) -> PreparedConfig:
         """The slow part of a config change (filter design, geometry); touches no engine
         state, so a worker thread may run it while the control loop ticks."""
-        return PreparedConfig(cfg, design(cfg), np.ascontiguousarray(geometry_from_config(cfg.geometry).G))
+        return PreparedConfig(cfg, design(cfg), np.ascontiguousarray(geometry_from_config(cfg.geometry).G),
+                              design_mpc(cfg) if cfg.cueing.mode == "mpc" else None)
 
     def apply(self, p: PreparedConfig) -> None:
         """Take a prepared config from the next tick on (microseconds: a swap of arrays).
@@ -235,6 +309,12 @@ class CueingEngine:
         self.G = p.G
         self.conditioner.retune(p.cfg.conditioning)
         self.cfg = p.cfg
+        was = self.mpc
+        self._start_mpc(p.mpc)
+        if was is not None and self.mpc is not None and self.mpc is not was:
+            # a retune within the mpc mode: the plan in force is followed on (its own table
+            # says its steps), the new planner's first plan takes over from it
+            self.mpc.last_plan_k = self.mpc.k
 
     def reconfigure(self, cfg: PlatformConfig) -> None:
         """:meth:`prepare` and :meth:`apply` in one call (offline use and tests)."""
@@ -300,7 +380,10 @@ def replay_chunks(cfg: PlatformConfig, rec: VehicleRecording, chunk: int = CHUNK
     j = 0
     for k0 in range(0, n, chunk):
         view = buf[: min(chunk, n - k0)]
-        j = _run(segs, j, float(rec.t[0]), k0, eng.dt, eng.st, eng.fb, eng.fa, eng.fz, d.prm, eng.G, view)
+        if eng.mpc is None:
+            j = _run(segs, j, float(rec.t[0]), k0, eng.dt, eng.st, eng.fb, eng.fa, eng.fz, d.prm, eng.G, eng.pl, view)
+        else:
+            j = eng.run_mpc(segs, j, float(rec.t[0]), k0, view)
         yield view
 
 

@@ -1,4 +1,4 @@
-"""``atlas-cueing evaluate``: all three modes on one recording, metrics JSON and PNG plots."""
+"""``atlas-cueing evaluate``: every mode on one recording, metrics JSON and PNG plots."""
 
 from __future__ import annotations
 
@@ -13,7 +13,7 @@ from .jsonutil import dumps
 from .perception import AXES, ROT_AXES, cockpit_signals, evaluate, perceived, vehicle_signals
 from .washout import C_P
 
-MODES = ("classical", "unlimited", "attitude")
+MODES = ("classical", "unlimited", "attitude", "mpc")
 
 
 def ratios(summary: dict[str, float], classical: dict[str, float]) -> dict[str, float]:

@@ -137,6 +137,28 @@ def otolith(K: float, tL: float, tS: float, tA: float) -> control.TransferFuncti
     return K * (tA * s + 1) / ((tL * s + 1) * (tS * s + 1))
 
 
+def state_space(sys: control.TransferFunction) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A, B, C) of a strictly proper SISO transfer function (x' = A x + B u, y = C x)."""
+    num, den = (np.asarray(x, dtype=float).ravel() for x in (sys.num[0][0], sys.den[0][0]))
+    A, B, C, D = signal.tf2ss(num, den)
+    if np.abs(D).max(initial=0.0) > 0:
+        raise ValueError("state_space: the transfer function is not strictly proper")
+    return A, B[:, 0], C[0]
+
+
+def zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact discretisation for an input held over dt [s]:
+        [[Ad, Bd], [0, I]] = expm([[A, B], [0, 0]] dt)."""
+    from scipy.linalg import expm
+
+    n = A.shape[0]
+    B2 = B.reshape(n, -1)
+    M = np.zeros((n + B2.shape[1], n + B2.shape[1]))
+    M[:n, :n], M[:n, n:] = A, B2
+    E = expm(M * dt)
+    return E[:n, :n], E[:n, n:].reshape(B.shape)
+
+
 # -- Compiled per-tick step ---------------------------------------------------------------
 
 

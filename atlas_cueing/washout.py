@@ -45,8 +45,8 @@ from .layout import Field, Layout
 from .messages import COMMAND_ROW
 from .workspace import limit_axis
 
-MODES = {"classical": 0, "unlimited": 1, "attitude": 2}
-CLASSICAL, UNLIMITED, ATTITUDE = 0, 1, 2
+MODES = {"classical": 0, "unlimited": 1, "attitude": 2, "mpc": 3}
+CLASSICAL, UNLIMITED, ATTITUDE, MPC = 0, 1, 2, 3
 
 # The layouts of the flat float64 vectors of the compiled tick, one table each
 # (``atlas_cueing.layout``: offsets generated, overlap and contiguity checked at import).
@@ -65,11 +65,20 @@ PARAMS = Layout("washout parameters", [
     Field("tgain", 3), Field("rgain", 3),
     Field("comp_k", 3, doc="unlimited mode: c / K_t - 1 per axis, the tilt error's extra input gain"),
     Field("dc", N_FILTERS, doc="DC gain of each filter slot, for steady-state starts"),
+    Field("oto_a", 4, doc="mpc mode: the otolith model at the control rate, x <- A x + B u (2 states)"),
+    Field("oto_b", 2),
+    Field("canal_a", 9, doc="mpc mode: the canal model (roll/pitch mean) at the control rate (3 states)"),
+    Field("canal_b", 3),
+    Field("fb_step", doc="mpc mode: the fallback blend's step per tick, dt / cueing.mpc.fallback_blend_s"),
+    Field("gap_phi", 9, doc="mpc mode: the gap's decay over a tick, expm(A dt), A with three poles at "
+                            "-1 / cueing.mpc.fallback_decay_s"),
 ])
 P_DT, P_MODE, P_TILT_GAIN, P_TILT_RATE, P_TILT_K, P_TILT_MAX, P_KP, P_KV = PARAMS.offsets(
     "dt", "mode", "tilt_gain", "tilt_rate", "tilt_k", "tilt_max", "kp", "kv")
 P_POS, P_VEL, P_ACC, P_JERK, P_TGAIN, P_RGAIN = PARAMS.offsets("pos", "vel", "acc", "jerk", "tgain", "rgain")
 P_DC, P_COMP_K = PARAMS.offsets("dc", "comp_k")
+P_OTO_A, P_OTO_B, P_CANAL_A, P_CANAL_B, P_FB_STEP = PARAMS.offsets("oto_a", "oto_b", "canal_a", "canal_b", "fb_step")
+P_GAP_PHI = PARAMS.offsets("gap_phi")[0]
 N_PARAMS = PARAMS.size
 
 #: State vector; ``_initialise`` zeroes ``st[S_P:S_OM + 3]``, so p, v, a, om stay contiguous
@@ -81,13 +90,35 @@ STATE = Layout("washout state", [
     Field("fu", N_FILTERS, doc="the last input of each filter slot, for a live retune"),
     Field("blend", doc="progress s in [0, 1] of a live retune's blend (1: none running)"),
     Field("blend_step", doc="its step per tick, dt / cueing.retune_blend_s"),
-], contiguous={"motion": ("p", "v", "a", "om")})
+    Field("mpc_p", 3, "m", doc="mpc mode: the plan's gantry position in W at this tick"),
+    Field("mpc_v", 3, "m/s"), Field("mpc_a", 3, "m/s^2"),
+    Field("mpc_om", 2, "rad/s", doc="the plan's tilt rates (x: about W's y, y: about -x of W)"),
+    Field("mpc_k", doc="ticks since the plan in force began"),
+    Field("mpc_fb", doc="fallback progress s in [0, 1] (0: the plan, 1: the unlimited filters)"),
+    Field("mpc_fb_on", doc="1: falling back (or fallen back), 0: following the plan"),
+    Field("mpc_gap", 9, doc="fallen back: the gap (p, v, a per axis) from the filters' desired motion to where "
+                            "the plan left the gantry, closing smoothly"),
+    Field("mpc_gap_set", doc="1 once the gap of this fallback is taken"),
+    Field("oto", 6, doc="otolith model state of the specific-force error in W, 2 per axis"),
+    Field("canal", 6, doc="canal model state of the plan's tilt rates, 3 per horizontal axis"),
+], contiguous={"motion": ("p", "v", "a", "om"), "plan": ("mpc_p", "mpc_v", "mpc_a", "mpc_om")})
 S_Q, S_P, S_V, S_A, S_OM, S_TILT, S_INIT, S_CLAMPS = STATE.offsets(
     "q", "p", "v", "a", "om", "tilt", "init", "clamps")
 S_FU, S_BLEND, S_BLEND_STEP = STATE.offsets("fu", "blend", "blend_step")
 S_PSI0, S_QOFF = STATE.offsets("psi0", "qoff")
+S_MPC_P, S_MPC_V, S_MPC_A, S_MPC_OM, S_MPC_K = STATE.offsets("mpc_p", "mpc_v", "mpc_a", "mpc_om", "mpc_k")
+S_MPC_FB, S_MPC_FB_ON, S_OTO, S_CANAL = STATE.offsets("mpc_fb", "mpc_fb_on", "oto", "canal")
+S_MPC_GAP, S_MPC_GAP_SET = STATE.offsets("mpc_gap", "mpc_gap_set")
 INIT_FRESH, INIT_RUNNING, INIT_PRESET = 0.0, 1.0, 2.0
 N_STATE = STATE.size
+
+#: The plan the mpc mode follows (``atlas_cueing.mpc``): per step, the gantry's jerk per
+#: axis of W [m/s^3] and the tilt accelerations [rad/s^2], each held for ``step_ticks``.
+PLAN_MAX_STEPS = 60
+PLAN_INPUTS = 5  # j_x, j_y, j_z, alpha_x, alpha_y
+PLAN = Layout("mpc plan", [Field("steps"), Field("step_ticks"), Field("u", PLAN_INPUTS * PLAN_MAX_STEPS)])
+L_STEPS, L_STEP_TICKS, L_U = PLAN.offsets("steps", "step_ticks", "u")
+N_PLAN = PLAN.size
 
 #: Command row: p(3) v(3) a(3) q_WC(4) Omega(3) Omega_dot(3) wheels(n), the motion command's table
 C_P, C_V, C_A, C_Q, C_OM, C_OMD, C_WHEELS = COMMAND_ROW.offsets("p", "v", "a", "q_WC", "Omega", "Omega_dot", "wheels")
@@ -117,7 +148,7 @@ def design(cfg: PlatformConfig) -> WashoutDesign:
     """Design and discretise every washout filter of ``cfg`` at the control rate (a copy of
     a recent design of the same ``cueing``, ``gantry`` and control rate when there is one)."""
     key = json.dumps([cfg.cueing.model_dump(mode="json"), cfg.gantry.model_dump(mode="json"),
-                      cfg.rates.control_hz], sort_keys=True)
+                      cfg.perception.model_dump(mode="json"), cfg.rates.control_hz], sort_keys=True)
     with _DESIGNS_LOCK:
         d = _DESIGNS.get(key)
         if d is not None:
@@ -131,6 +162,17 @@ def design(cfg: PlatformConfig) -> WashoutDesign:
     return WashoutDesign(dt=d.dt, filters={k: dataclasses.replace(f, b=f.b.copy(), a=f.a.copy())
                                            for k, f in d.filters.items()},
                          fb=d.fb.copy(), fa=d.fa.copy(), prm=d.prm.copy())
+
+
+def vestibular_models(cfg: PlatformConfig) -> tuple[tuple[np.ndarray, np.ndarray, np.ndarray],
+                                                    tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Continuous (A, B, C) of the otolith (2 states) and of the canal for the horizontal
+    axes (3 states; its long time constant the mean of roll's and pitch's) of
+    ``cfg.perception``: what the mpc mode predicts the pilot perceives."""
+    o, c = cfg.perception.otolith, cfg.perception.canal
+    oto = flt.state_space(flt.otolith(o.K, o.tL_s, o.tS_s, o.tA_s))
+    can = flt.state_space(flt.canal(0.5 * (c.tL_s[0] + c.tL_s[1]), c.tS_s, c.tA_s))
+    return oto, can
 
 
 def _design(cfg: PlatformConfig) -> WashoutDesign:
@@ -196,6 +238,17 @@ def _design(cfg: PlatformConfig) -> WashoutDesign:
     for i in range(3):
         k_t = tr.gain[i]
         prm[P_COMP_K + i] = ti.compensation_gain / k_t - 1.0 if abs(k_t) > 1e-6 else 0.0
+    # mpc mode: the vestibular models of the error the planner starts from, at the tick
+    (Ao, Bo, _), (Ac, Bc, _) = vestibular_models(cfg)
+    Aod, Bod = flt.zoh(Ao, Bo, dt)
+    Acd, Bcd = flt.zoh(Ac, Bc, dt)
+    prm[P_OTO_A:P_OTO_A + 4], prm[P_OTO_B:P_OTO_B + 2] = Aod.ravel(), Bod
+    prm[P_CANAL_A:P_CANAL_A + 9], prm[P_CANAL_B:P_CANAL_B + 3] = Acd.ravel(), Bcd
+    prm[P_FB_STEP] = dt / c.mpc.fallback_blend_s
+    # the fallback's gap g closes as g''' + 3 w g'' + 3 w^2 g' + w^3 g = 0 (continuous in p, v, a)
+    wg = 1.0 / c.mpc.fallback_decay_s
+    Ag = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-wg ** 3, -3 * wg ** 2, -3 * wg]])
+    prm[P_GAP_PHI:P_GAP_PHI + 9] = flt.zoh(Ag, np.zeros(3), dt)[0].ravel()
     return WashoutDesign(dt=dt, filters=fs, fb=fb, fa=fa, prm=prm)
 
 
@@ -287,7 +340,7 @@ def _steady(fb: np.ndarray, fa: np.ndarray, fz: np.ndarray, prm: np.ndarray, i: 
 def _steady_translational(f, q, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np.ndarray,
                           prm: np.ndarray, mode: int) -> None:
     """The translational filters in steady state on their input at attitude q."""
-    if mode == UNLIMITED:
+    if mode == UNLIMITED or mode == MPC:
         tgt = _tilt_target(f[0], f[1], f[2], prm[P_TILT_GAIN])
         uW = _translational_input(q, f, tgt, prm[P_COMP_K], prm[P_COMP_K + 1], prm[P_COMP_K + 2])
     else:
@@ -295,6 +348,20 @@ def _steady_translational(f, q, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, 
     for i in range(3):
         for slot in (F_POS, F_VEL, F_ACC):
             _steady(fb, fa, fz, prm, slot + i, uW[i])
+
+
+@compiled
+def _start_plan(st: np.ndarray) -> None:
+    """mpc mode at a (re)start: fallen back fully, so that the filters run from the gantry's
+    state and the first plan takes over from there; the vestibular models at rest."""
+    for i in range(3):
+        st[S_MPC_P + i], st[S_MPC_V + i], st[S_MPC_A + i] = st[S_P + i], st[S_V + i], st[S_A + i]
+    st[S_MPC_OM] = st[S_MPC_OM + 1] = 0.0
+    st[S_MPC_K] = 0.0
+    st[S_MPC_FB] = st[S_MPC_FB_ON] = 1.0
+    st[S_MPC_GAP_SET] = 0.0  # the filters' start and the gantry's state: the gap closes from there
+    st[S_OTO:S_OTO + 6] = 0.0
+    st[S_CANAL:S_CANAL + 6] = 0.0
 
 
 @compiled
@@ -312,7 +379,7 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
         _steady(fb, fa, fz, prm, F_TILT + i, f[i])
     if preset:
         q = (st[S_Q], st[S_Q + 1], st[S_Q + 2], st[S_Q + 3])
-        if mode == UNLIMITED:
+        if mode == UNLIMITED or mode == MPC:
             d = qrotate_inv(q, UP_C)
             wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
             for i in range(3):
@@ -333,12 +400,13 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
             for i in range(4):
                 st[S_QOFF + i] = qo[i]
         _steady_translational(f, q, st, fb, fa, fz, prm, mode)
+        _start_plan(st)
         st[S_INIT] = INIT_RUNNING
         st[S_BLEND] = 1.0
         return
     st[S_PSI0] = 0.0
     st[S_QOFF], st[S_QOFF + 1], st[S_QOFF + 2], st[S_QOFF + 3] = 1.0, 0.0, 0.0, 0.0
-    if mode == UNLIMITED:
+    if mode == UNLIMITED or mode == MPC:
         # The cockpit starts already tilted onto the sustained specific force.
         tgt = _tilt_target(f[0], f[1], f[2], prm[P_TILT_GAIN])
         r = rotation_between(UP_C, tgt, ROLL_AXIS)
@@ -360,6 +428,7 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
         st[S_Q + i] = q[i]
     _steady_translational(f, q, st, fb, fa, fz, prm, mode)
     st[S_P:S_OM + 3] = 0.0
+    _start_plan(st)
     st[S_INIT] = INIT_RUNNING
     st[S_BLEND] = 1.0
 
@@ -410,11 +479,82 @@ def preset_pose(st: np.ndarray, q_WC, p, v, a, Omega) -> None:
 
 
 @compiled
+def _plan_step(st: np.ndarray, pl: np.ndarray) -> int:
+    """The step of the plan in force at this tick (``steps``: beyond its end)."""
+    n, T = int(pl[L_STEPS]), int(pl[L_STEP_TICKS])
+    if T <= 0:
+        return n
+    return min(int(st[S_MPC_K]) // T, n)
+
+
+@compiled
+def _follow_plan(st: np.ndarray, pl: np.ndarray, prm: np.ndarray, ps: int, i: int, p_f: float, v_f: float,
+                 a_f: float, dt: float) -> tuple[float, float, float]:
+    """mpc mode, gantry axis i: the desired (p, v, a) of this tick.
+
+    Following a plan: its state, which then moves on one tick at the step's jerk j, exactly
+    for a jerk held over the tick:
+        p += v dt + a dt^2/2 + j dt^3/6,  v += a dt + j dt^2/2,  a += j dt.
+    Fallen back: the unlimited filters' (p_f, v_f, a_f) plus the gap g from them to where
+    the plan left the gantry, taken at the first tick of the fallback and closing smoothly
+    (``gap_phi``): nothing steps, and the gantry is not hurried across to the filters'
+    position (a blend of the two positions over half a second pushed heave to 1.5 m/s^2).
+    The plan's state follows, so that the next plan takes over from there."""
+    if st[S_MPC_FB_ON] > 0.5:
+        g = S_MPC_GAP + 3 * i
+        if st[S_MPC_GAP_SET] < 0.5:
+            st[g], st[g + 1], st[g + 2] = st[S_MPC_P + i] - p_f, st[S_MPC_V + i] - v_f, st[S_MPC_A + i] - a_f
+        g0, g1, g2 = st[g], st[g + 1], st[g + 2]
+        p, v, a = p_f + g0, v_f + g1, a_f + g2
+        st[S_MPC_P + i], st[S_MPC_V + i], st[S_MPC_A + i] = p, v, a
+        for r in range(3):
+            st[g + r] = prm[P_GAP_PHI + 3 * r] * g0 + prm[P_GAP_PHI + 3 * r + 1] * g1 + prm[P_GAP_PHI + 3 * r + 2] * g2
+        return p, v, a
+    p, v, a = st[S_MPC_P + i], st[S_MPC_V + i], st[S_MPC_A + i]
+    j = pl[L_U + PLAN_INPUTS * ps + i] if ps < int(pl[L_STEPS]) else 0.0
+    st[S_MPC_P + i] = p + v * dt + 0.5 * a * dt * dt + j * dt * dt * dt / 6.0
+    st[S_MPC_V + i] = v + a * dt + 0.5 * j * dt * dt
+    st[S_MPC_A + i] = a + j * dt
+    return p, v, a
+
+
+@compiled
+def _mpc_end_of_tick(st: np.ndarray, pl: np.ndarray, prm: np.ndarray, ps: int, full_fb: bool, q, f,
+                     out: np.ndarray, dap0: float, dap1: float, dt: float) -> None:
+    """mpc mode, after the tick: the plan's tilt rates move on at the step's tilt
+    accelerations, the fallback's blend moves on, and the vestibular models run on what
+    this tick commanded (the state the next plan starts from):
+        otolith per axis of W on e_W = (a_W - g_W) - R_WC f_B (the cockpit's specific force
+        minus the vehicle's, in W);  canal per horizontal axis on the tilt rates applied."""
+    if st[S_MPC_FB_ON] < 0.5:  # following: the tilt rates move on (fallen back: held, then blended)
+        if ps < int(pl[L_STEPS]):
+            st[S_MPC_OM] += pl[L_U + PLAN_INPUTS * ps + 3] * dt
+            st[S_MPC_OM + 1] += pl[L_U + PLAN_INPUTS * ps + 4] * dt
+        st[S_MPC_K] += 1.0
+    if st[S_MPC_FB_ON] > 0.5 and st[S_MPC_FB] < 1.0:
+        st[S_MPC_FB] = min(1.0, st[S_MPC_FB] + prm[P_FB_STEP])
+    fW = qrotate(q, f)
+    for i in range(3):
+        e = out[C_A + i] - (G0 if i == 2 else 0.0) - fW[i]
+        x0, x1 = st[S_OTO + 2 * i], st[S_OTO + 2 * i + 1]
+        st[S_OTO + 2 * i] = prm[P_OTO_A] * x0 + prm[P_OTO_A + 1] * x1 + prm[P_OTO_B] * e
+        st[S_OTO + 2 * i + 1] = prm[P_OTO_A + 2] * x0 + prm[P_OTO_A + 3] * x1 + prm[P_OTO_B + 1] * e
+    for i in range(2):
+        u = dap0 if i == 0 else dap1
+        b = S_CANAL + 3 * i
+        x0, x1, x2 = st[b], st[b + 1], st[b + 2]
+        for r in range(3):
+            st[b + r] = (prm[P_CANAL_A + 3 * r] * x0 + prm[P_CANAL_A + 3 * r + 1] * x1
+                         + prm[P_CANAL_A + 3 * r + 2] * x2 + prm[P_CANAL_B + r] * u)
+
+
+@compiled
 def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np.ndarray,
-                 prm: np.ndarray, G: np.ndarray, out: np.ndarray) -> None:
+                 prm: np.ndarray, G: np.ndarray, pl: np.ndarray, out: np.ndarray) -> None:
     """One control tick: vehicle (f_B, w_B, q_NB) -> motion command row ``out`` (19 + n).
 
-    State ``st`` and filter states ``fz`` are updated in place.
+    State ``st`` and filter states ``fz`` are updated in place; ``pl``: the plan the mpc
+    mode follows (``PLAN``; unused by the other modes).
     """
     if st[S_INIT] != INIT_RUNNING:
         _initialise(f, w, qv, st, fb, fa, fz, prm)
@@ -429,7 +569,14 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
     fl1 = _step(fb, fa, fz, st, wb, F_TILT + 1, f[1])
     fl2 = _step(fb, fa, fz, st, wb, F_TILT + 2, f[2])
 
-    if mode == UNLIMITED:
+    fbw = 0.0  # mpc mode: the fallback's weight (0: the plan, 1: the unlimited filters)
+    full_fb = False
+    if mode == MPC:
+        fs = st[S_MPC_FB]
+        fbw = fs * fs * (3.0 - 2.0 * fs)
+        full_fb = fs >= 1.0
+    dap0 = dap1 = 0.0  # mpc mode: the tilt rates applied, in the plan's coordinates
+    if mode == UNLIMITED or mode == MPC:
         # "up" as seen in the cockpit, and where the sustained specific force wants it
         d = qrotate_inv(q, UP_C)
         tgt = _tilt_target(fl0, fl1, fl2, prm[P_TILT_GAIN])
@@ -439,14 +586,22 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
         ang = math.sqrt(rv[0] ** 2 + rv[1] ** 2 + rv[2] ** 2)
         rate = min(prm[P_TILT_K] * ang, prm[P_TILT_RATE])
         k_tilt = rate / ang if ang > 1e-12 else 0.0
+        wt0, wt1, wt2 = -k_tilt * rv[0], -k_tilt * rv[1], -k_tilt * rv[2]
+        if mode == MPC:
+            # the plan's tilt: omega_W = (-om_y, om_x, 0) (see ``atlas_cueing.mpc``), blended
+            # into the filters' tilt law by the fallback's weight
+            ft = qrotate(q, (wt0, wt1, wt2))
+            if full_fb:  # the plan takes over from here when the next one comes
+                st[S_MPC_OM], st[S_MPC_OM + 1] = ft[1], -ft[0]
+            tp = qrotate_inv(q, (-st[S_MPC_OM + 1], st[S_MPC_OM], 0.0))
+            wt0, wt1, wt2 = tp[0] + fbw * (wt0 - tp[0]), tp[1] + fbw * (wt1 - tp[1]), tp[2] + fbw * (wt2 - tp[2])
+            at = qrotate(q, (wt0, wt1, wt2))
+            dap0, dap1 = at[1], -at[0]
         # w_B = (w_B . d) d  [about the vertical: followed]  +  w_perp  [tilting: high-passed]
         wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
-        wc0 = wd * d[0] - k_tilt * rv[0] + _step(
-            fb, fa, fz, st, wb, F_RATE, w[0] - wd * d[0])
-        wc1 = wd * d[1] - k_tilt * rv[1] + _step(
-            fb, fa, fz, st, wb, F_RATE + 1, w[1] - wd * d[1])
-        wc2 = wd * d[2] - k_tilt * rv[2] + _step(
-            fb, fa, fz, st, wb, F_RATE + 2, w[2] - wd * d[2])
+        wc0 = wd * d[0] + wt0 + _step(fb, fa, fz, st, wb, F_RATE, w[0] - wd * d[0])
+        wc1 = wd * d[1] + wt1 + _step(fb, fa, fz, st, wb, F_RATE + 1, w[1] - wd * d[1])
+        wc2 = wd * d[2] + wt2 + _step(fb, fa, fz, st, wb, F_RATE + 2, w[2] - wd * d[2])
         # q_WC <- q_WC exp(w_c dt): body-frame rotation over the tick
         q_new = qnormalize(qmul(q, qexp((wc0 * dt, wc1 * dt, wc2 * dt))))
     elif mode == CLASSICAL:
@@ -475,16 +630,19 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
         out[C_Q + i] = q_new[i]
 
     # Translational channel: K_t high-pass (q_WC f_B q_WC^* + g_W), the tilt error at gain
-    # c in the unlimited mode (``_translational_input``) -> workspace
-    if mode == UNLIMITED:
+    # c in the unlimited (and mpc) mode (``_translational_input``) -> workspace
+    if mode == UNLIMITED or mode == MPC:
         uW = _translational_input(q_new, f, tgt, prm[P_COMP_K], prm[P_COMP_K + 1], prm[P_COMP_K + 2])
     else:
         uW = _translational_input(q_new, f, UP_C, 0.0, 0.0, 0.0)
+    ps = _plan_step(st, pl) if mode == MPC else 0
     for i in range(3):
         u = uW[i]
         p_d = _step(fb, fa, fz, st, wb, F_POS + i, u)
         v_d = _step(fb, fa, fz, st, wb, F_VEL + i, u)
         a_d = _step(fb, fa, fz, st, wb, F_ACC + i, u)
+        if mode == MPC:
+            p_d, v_d, a_d = _follow_plan(st, pl, prm, ps, i, p_d, v_d, a_d, dt)
         p, v, a, clamped = limit_axis(
             st[S_P + i], st[S_V + i], st[S_A + i], p_d, v_d, a_d,
             prm[P_POS + i], prm[P_VEL + i], prm[P_ACC + i], prm[P_JERK + i],
@@ -493,6 +651,10 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
         st[S_P + i], st[S_V + i], st[S_A + i] = p, v, a
         st[S_CLAMPS] += clamped
         out[C_P + i], out[C_V + i], out[C_A + i] = p, v, a
+    if mode == MPC:
+        if st[S_MPC_FB_ON] > 0.5:
+            st[S_MPC_GAP_SET] = 1.0
+        _mpc_end_of_tick(st, pl, prm, ps, full_fb, q_new, f, out, dap0, dap1, dt)
 
     if st[S_BLEND] < 1.0:
         st[S_BLEND] = min(1.0, st[S_BLEND] + st[S_BLEND_STEP])

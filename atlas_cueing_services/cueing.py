@@ -26,6 +26,7 @@ from atlas_cueing.engine import CueingEngine
 from atlas_cueing.messages import MotionCommand
 from atlas_cueing.runtime import CueingController
 
+from .mpc_worker import ThreadSolver
 from .stage import Stage, background_thread_priority, sleep_until
 from .zsession import binary_publisher
 
@@ -41,7 +42,8 @@ class CueingStage(Stage):
 
     def __init__(self, *args, **kw) -> None:
         super().__init__(*args, **kw)
-        engine = CueingEngine(self.cfg)
+        # the mpc mode's plans are solved in a worker (idle in the other modes)
+        engine = CueingEngine(self.cfg, mpc_solver=ThreadSolver(self.cfg.stages.nice))
         engine.warm_up()
         self.ctrl = CueingController(self.cfg, random.getrandbits(32), engine)
         self.lock = threading.Lock()

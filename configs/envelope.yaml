@@ -66,6 +66,24 @@ ranges:
   cueing.rotational.hp_wn_rad_s:          {min: 0.05,  max: 20.0}
   cueing.rotational.hp_zeta:              {min: 0.1,   max: 5.0}
   cueing.retune_blend_s:                  {min: 0.05,  max: 10.0}     # a live retune's blend
+  # the mpc mode's planner (docs/cueing.md, "The MPC mode")
+  cueing.mpc.step_s:                      {min: 0.01,  max: 0.5}
+  cueing.mpc.steps:                       {min: 3,     max: 60}
+  cueing.mpc.solve_every_s:               {min: 0.002, max: 0.2}
+  cueing.mpc.latency_s:                   {min: 0.001, max: 0.1}
+  cueing.mpc.max_plan_age_s:              {min: 0.005, max: 1.0}
+  cueing.mpc.fallback_blend_s:            {min: 0.05,  max: 5.0}
+  cueing.mpc.fallback_decay_s:            {min: 0.1,   max: 10.0}
+  cueing.mpc.max_tilt_deg:                {min: 5.0,   max: 60.0}
+  cueing.mpc.limit_fraction:              {min: 0.2,   max: 1.0}
+  cueing.mpc.tilt_acceleration_limit_deg_s2: {min: 0.1, max: 200.0}
+  cueing.mpc.weights.specific_force:      {min: 0.0,   max: 1.0e+4}
+  cueing.mpc.weights.rotation:            {min: 0.0,   max: 1.0e+5}
+  cueing.mpc.weights.position:            {min: 0.0,   max: 1.0e+3}
+  cueing.mpc.weights.velocity:            {min: 0.0,   max: 1.0e+3}
+  cueing.mpc.weights.jerk:                {min: 1.0e-8, max: 1.0}
+  cueing.mpc.weights.tilt_acceleration:   {min: 1.0e-4, max: 1.0e+4}
+  cueing.mpc.weights.terminal:            {min: 0.0,   max: 10.0}
   conditioning.process_noise_force:       {min: 1.0e-6,  max: 1.0e+6}   # (m/s^3)^2/Hz
   conditioning.process_noise_rate:        {min: 1.0e-6,  max: 1.0e+6}   # (rad/s^2)^2/Hz
   conditioning.measurement_noise_force:   {min: 1.0e-9,  max: 1.0e+3}   # (m/s^2)^2

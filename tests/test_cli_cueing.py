@@ -108,7 +108,7 @@ def test_evaluate_writes_metrics_and_plots_for_all_modes(tmp_path: Path):
     r = cli("evaluate", str(v), "--out", str(tmp_path / "ev"))
     assert r.returncode == 0, r.stderr
     m = json.loads((tmp_path / "ev" / "metrics.json").read_text())
-    assert set(m) == {"classical", "unlimited", "attitude"}
+    assert set(m) == {"classical", "unlimited", "attitude", "mpc"}
     for mode in m.values():
         assert set(mode["specific_force"]) == {"x", "y", "z"}
         assert set(mode["angular_velocity"]) == {"roll", "pitch", "yaw"}
@@ -126,8 +126,9 @@ def test_evaluate_writes_metrics_and_plots_for_all_modes(tmp_path: Path):
     yaw_rmse = {k: v["angular_velocity"]["yaw"]["rmse"] for k, v in m.items()}
     assert yaw_rmse["attitude"] < 0.5 * yaw_rmse["classical"], yaw_rmse
     assert yaw_rmse["unlimited"] < yaw_rmse["classical"], yaw_rmse
+    assert yaw_rmse["mpc"] < yaw_rmse["classical"], yaw_rmse  # the mpc mode's yaw is the unlimited mode's
     assert all(v == 1.0 for v in m["classical"]["ratio_to_classical"].values())
-    for mode in ("classical", "unlimited", "attitude"):
+    for mode in ("classical", "unlimited", "attitude", "mpc"):
         assert (tmp_path / "ev" / f"{mode}.png").read_bytes()[:4] == b"\x89PNG"
 
 
@@ -137,3 +138,7 @@ def test_bench_json_reports_tick_and_batch(tmp_path: Path):
     b = json.loads(r.stdout)
     assert b["tick_us"]["p50"] > 0 and b["tick_us"]["p99"] >= b["tick_us"]["p50"]
     assert b["batch_ticks_per_s"] > 1000 and math.isfinite(b["batch_ticks_per_s"])
+    # the mpc mode: the control thread's tick and, apart, each plan; every plan was taken
+    m = b["mpc"]
+    assert m["tick_us"]["p50"] > 0 and m["plan_ms"]["p99"] >= m["plan_ms"]["p50"] > 0
+    assert m["counters"]["mpc_plans"] >= m["counters"]["mpc_requests"] - 1

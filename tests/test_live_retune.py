@@ -172,7 +172,8 @@ def test_a_retune_to_a_different_config_stays_bounded_and_converges_to_the_new_d
 
 @pytest.mark.parametrize(("old", "new"), [("unlimited", "classical"), ("classical", "attitude"),
                                           ("unlimited", "attitude"), ("attitude", "unlimited"),
-                                          ("classical", "unlimited"), ("attitude", "classical")])
+                                          ("classical", "unlimited"), ("attitude", "classical"),
+                                          ("unlimited", "mpc"), ("mpc", "unlimited")])
 def test_a_live_change_of_mode_mid_manoeuvre_starts_the_new_mode_from_the_present_attitude(old, new):
     """The reproduction: unlimited -> classical mid-turn commanded 202 rad/s, classical ->
     attitude 580 rad/s (the new mode started from its own idea of the attitude). Now the
