@@ -427,6 +427,7 @@ class CueingController:
         return {"stale": self.stale, "tau_s": self.tau if self.tau0 is not None else None,
                 "gaps": self.follower.gaps, "seq": self.seq, "clamps": self.engine.clamp_count,
                 "retunes": self.engine.retunes, "blending": self.engine.blending,
+                "mpc": self.engine.mpc.status() if self.engine.mpc is not None else None,
                 "counters": {**self.counters, **self.follower.counters}}
 
 

@@ -525,7 +525,7 @@ async function loadConfig(rerender = true) {
   $("source").textContent = c.config.source.kind === "jsbsim" ? `JSBSim (${c.config.source.aircraft})` : c.config.source.kind;
   const mode = $("mode");
   if (!mode.options.length) {
-    for (const o of ["classical", "unlimited", "attitude"]) { const op = document.createElement("option"); op.value = op.textContent = o; mode.appendChild(op); }
+    for (const o of ["classical", "unlimited", "attitude", "mpc"]) { const op = document.createElement("option"); op.value = op.textContent = o; mode.appendChild(op); }
   }
   mode.value = c.config.cueing.mode;
   if (rerender) {
