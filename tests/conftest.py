@@ -56,3 +56,37 @@ def paper45_yaml(tmp_path: Path) -> Path:
         f"    r1x: {math.cos(math.pi / 4)!r}\n    r1z: {-math.sin(math.pi / 4)!r}\n    rz: 0.1\n"
     )
     return p
+
+
+#: The longest tests of the fast tier (a few seconds each, the first two 10-20 s), in the
+#: order they are handed to the xdist workers: first. With ``-n 2`` the load scheduler deals
+#: the first quarter of the collection out in turn and the rest as workers ask for more, so
+#: the long ones run side by side from the start and the many short ones even out the end
+#: (one of them last made the wall clock ~10 s longer while the other worker sat idle). The
+#: order of the rest is unchanged; every test stays independent of the order.
+LONGEST_FIRST = (
+    "tests/test_wire_fuzz.py::test_nothing_on_the_wire_takes_the_platform_out_of_its_limits",
+    "tests/test_api_schemathesis.py::test_schemathesis_all_checks_pass_against_the_live_openapi",
+    "tests/test_cli_cueing.py::test_bench_json_reports_tick_and_batch",
+    "tests/test_core_purity.py::test_core_modules_import_no_io_framework",
+    "tests/test_live_retune.py::test_a_retune_to_a_different_config_stays_bounded_and_converges_to_the_new_design",
+    "tests/test_envelope.py::test_run_exits_2_as_a_user_sees_it",
+    "tests/test_runtime.py::test_a_live_retune_mid_turn_gives_no_gap_and_no_step_at_the_drives",
+    "tests/test_cli_cueing.py::test_evaluate_writes_metrics_and_plots_for_all_modes",
+    "tests/test_cueing.py::test_at_rest_the_platform_stays_home_without_drift",
+    "tests/test_runtime.py::test_commands_that_stop_mid_turn_brake_to_rest_within_the_limits_then_resume",
+    "tests/test_runtime.py::test_a_stale_source_washes_out_and_a_resumed_one_is_followed_within_a_second",
+    "tests/test_config.py::test_cli_refuses_unreadable_and_non_yaml",
+    "tests/test_runtime.py::test_estop_brakes_at_once_and_release_resumes_from_rest",
+    "tests/test_runtime.py::test_a_state_that_slips_through_is_recovered_from_within_a_second",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    def rank(item) -> int:
+        for i, prefix in enumerate(LONGEST_FIRST):
+            if item.nodeid == prefix or item.nodeid.startswith(prefix + "["):
+                return i
+        return len(LONGEST_FIRST)
+
+    items.sort(key=rank)  # stable: the rest keep their order
