@@ -6,6 +6,8 @@ a retune defect)."""
 
 from __future__ import annotations
 
+from functools import cache
+
 import numpy as np
 import pytest
 
@@ -37,8 +39,18 @@ def run_with_change(change, at_s: float = 6.0, name: str = "coordinated_turn"):
     cfg = default_config()
     rec = maneuver(name, duration_s=14.0)
     if change is None:
-        return cfg, stream(cfg, rec)
+        return cfg, never_retuned(name)
     return cfg, stream(cfg, rec, {int(at_s / DT): change(cfg)})
+
+
+@cache
+def never_retuned(name: str) -> tuple[np.ndarray, ...]:
+    """The run of the default config that never retunes (the same for every test that asks:
+    computed once a worker; a tuple of read-only rows, so that no test can change it)."""
+    rows = stream(default_config(), maneuver(name, duration_s=14.0))
+    for r in rows:
+        r.flags.writeable = False
+    return tuple(rows)
 
 
 def with_mode(cfg, mode):
@@ -170,6 +182,14 @@ def test_a_retune_to_a_different_config_stays_bounded_and_converges_to_the_new_d
         assert err.max() < 0.05, f"{name}: {err.max():.3f}"
 
 
+@cache
+def never_retuned_peak_rate(mode: str, name: str) -> float:
+    """The peak sphere rate of a 9 s run in one mode that never retunes (each of the six mode
+    pairs below asks for two of these: computed once a worker, not twice a pair)."""
+    rec = maneuver(name, duration_s=9.0)
+    return float(np.abs(np.array(stream(with_mode(default_config(), mode), rec))[:, 13:16]).max())
+
+
 @pytest.mark.parametrize(("old", "new"), [("unlimited", "classical"), ("classical", "attitude"),
                                           ("unlimited", "attitude"), ("attitude", "unlimited"),
                                           ("classical", "unlimited"), ("attitude", "classical")])
@@ -182,7 +202,7 @@ def test_a_live_change_of_mode_mid_manoeuvre_starts_the_new_mode_from_the_presen
     for name in ("coordinated_turn", "aileron_roll"):
         rec = maneuver(name, duration_s=9.0)
         rows = np.array(stream(cfg_old, rec, {6000: cfg_new}))
-        peak = max(np.abs(np.array(stream(c, rec))[:, 13:16]).max() for c in (cfg_old, cfg_new))
+        peak = max(never_retuned_peak_rate(mode, name) for mode in (old, new))
         assert np.isfinite(rows).all()
         assert np.abs(rows[:, 13:16]).max() <= 1.2 * peak + 0.05, name
         q = rows[:, 9:13]
