@@ -18,10 +18,21 @@ HEADER = "t,x,y,z,vx,vy,vz,ax,ay,az,qw,qx,qy,qz,wx,wy,wz,w1,w2,w3"
 
 @pytest.fixture(scope="module")
 def surge_csv(tmp_path_factory) -> Path:
+    """The input of the replay tests, written by the console script's ``main`` in this process
+    (the same command; the installed script itself, started as a user starts it, is judged by
+    test_the_installed_console_script_writes_a_maneuver below)."""
     p = tmp_path_factory.mktemp("man") / "surge.csv"
-    r = run_cli("maneuver", "surge_step", "--out", str(p))
+    r = cli("maneuver", "surge_step", "--out", str(p))
     assert r.returncode == 0, r.stderr
     return p
+
+
+def test_the_installed_console_script_writes_a_maneuver(tmp_path: Path, surge_csv: Path):
+    """``atlas-cueing maneuver`` started as a user starts it writes the same file as ``main``."""
+    p = tmp_path / "surge.csv"
+    r = run_cli("maneuver", "surge_step", "--out", str(p))
+    assert r.returncode == 0, r.stderr
+    assert p.read_bytes() == surge_csv.read_bytes()
 
 
 def test_every_maneuver_is_written(tmp_path: Path):
