@@ -58,12 +58,12 @@ def paper45_yaml(tmp_path: Path) -> Path:
     return p
 
 
-#: The longest tests of the fast tier (a few seconds each, the first two 10-20 s), in the
-#: order they are handed to the xdist workers: first. With ``-n 2`` the load scheduler deals
-#: the first quarter of the collection out in turn and the rest as workers ask for more, so
-#: the long ones run side by side from the start and the many short ones even out the end
-#: (one of them last made the wall clock ~10 s longer while the other worker sat idle). The
-#: order of the rest is unchanged; every test stays independent of the order.
+#: The longest tests of the fast tier (a few seconds each, the first two 10-25 s), first in
+#: the collection, in this order. With ``-n 2 --dist worksteal`` (pyproject.toml) the first
+#: worker starts on them while the second works through the short ones of its half and then
+#: takes over what the first still has waiting: the long tests run early, the short ones
+#: even out the end (test_wire_fuzz, collected near the end, used to run last and alone
+#: for ~15 s). The order of the rest is unchanged; every test stays independent of order.
 LONGEST_FIRST = (
     "tests/test_wire_fuzz.py::test_nothing_on_the_wire_takes_the_platform_out_of_its_limits",
     "tests/test_api_schemathesis.py::test_schemathesis_all_checks_pass_against_the_live_openapi",
