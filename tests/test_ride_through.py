@@ -9,6 +9,8 @@ end of the ride-through on the third; the e-stop is immediate whatever the horiz
 
 from __future__ import annotations
 
+from functools import cache
+
 import numpy as np
 import pytest
 
@@ -41,11 +43,24 @@ class StallRig(Rig):
         self.now += DT
 
 
+_BEFORE_STALL: dict[str, StallRig] = {}
+
+
 def fly_with_stall(stall_ms: float, cfg=None, after_s: float = 1.0) -> StallRig:
-    r = StallRig(cfg)
-    r.load(maneuver("coordinated_turn", duration_s=STALL_AT_S + 2.0))
-    while r.now < STALL_AT_S:
-        r.step_real()
+    cfg = cfg or default_config()
+    # the flight up to the stall is the same for every call with an equal config: flown once
+    # a worker (on a copy of the config, so that no caller can change it afterwards), and
+    # each call goes on from a fork of it (Rig.fork; checked by
+    # tests/test_runtime.py::test_a_forked_rig_goes_on_exactly_like_the_original)
+    key = cfg.model_dump_json()
+    if key not in _BEFORE_STALL:
+        r = StallRig(cfg.model_copy(deep=True))
+        r.load(maneuver("coordinated_turn", duration_s=STALL_AT_S + 2.0))
+        while r.now < STALL_AT_S:
+            r.step_real()
+        _BEFORE_STALL[key] = r
+    r = _BEFORE_STALL[key].fork()
+    assert r.cfg == cfg
     assert max(abs(w) for w in r.out[-1].wheel_speed) > 0.05  # moving when it stalls
     n_stall = round(stall_ms * 1e-3 / DT)
     n0 = len(r.out)
@@ -272,6 +287,16 @@ class DelayRig(StallRig):
             self.sub_step(s, cueing_alive(self.now))
 
 
+@cache
+def delay_rig_at_3_5_s() -> DelayRig:
+    """3.5 s into a 6 s coordinated turn on a link of no latency, in steps of 0.1 ms: how the
+    tests below begin; flown once a worker, each test goes on from a fork of it (Rig.fork)."""
+    r = DelayRig()
+    r.load(maneuver("coordinated_turn", duration_s=6.0))
+    r.fly_until(3.5)
+    return r
+
+
 def _judge_wall(r, t_from):
     """The actuator commands from t_from on: never back in control time, never two in a
     tenth of a period, the most that arrived in one millisecond."""
@@ -285,9 +310,7 @@ def _judge_wall(r, t_from):
 def test_a_step_of_link_latency_is_no_brake():
     """The link's latency goes up by 0.8 ms mid-turn while cueing is on time: the drives
     ride a tick or two, then follow the (later) commands again; never HELD."""
-    r = DelayRig()
-    r.load(maneuver("coordinated_turn", duration_s=6.0))
-    r.fly_until(3.5)
+    r = delay_rig_at_3_5_s().fork()
     r.delay = 0.8e-3
     r.fly_until(4.5)
     after = [a for t, a in r.emitted if t > 3.5]
@@ -302,9 +325,7 @@ def test_a_step_of_link_latency_is_no_brake():
 
 @pytest.mark.parametrize("stall_ms", [65.0, 150.0])
 def test_after_a_hold_time_never_steps_back_and_nothing_is_replayed_at_once(stall_ms):
-    r = DelayRig()
-    r.load(maneuver("coordinated_turn", duration_s=6.0))
-    r.fly_until(3.5)
+    r = delay_rig_at_3_5_s().fork()
     t0 = r.now
     r.fly_until(t0 + stall_ms * 1e-3, cueing_alive=lambda now: False)
     r.fly_until(t0 + 1.0)

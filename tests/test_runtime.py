@@ -6,7 +6,9 @@ judges what the drives would receive: the actuator commands.
 
 from __future__ import annotations
 
+import copy
 import math
+from functools import cache
 
 import numpy as np
 import pytest
@@ -100,6 +102,14 @@ class Rig:
                 self.seq += 1
             self.j += 1
         self.step(s)
+
+    def fork(self):
+        """An independent copy of this rig, to go on from where it is: everything deep-copied
+        (controllers, config, clock, source state) except the messages already sent, which
+        no one changes once sent and which the copies share (copying them would cost as much
+        as the flight they save). test_a_forked_rig_goes_on_exactly_like_the_original
+        checks that a fork is indistinguishable from the rig it was forked from."""
+        return copy.deepcopy(self, {id(m): m for m in (*self.out, *self.motion)})
 
     def actuators(self):
         return np.array([[*a.axis_pos, *a.axis_vel, *a.axis_acc, *a.wheel_speed, *a.wheel_accel, a.flags]
@@ -531,14 +541,52 @@ def test_a_sphere_limit_tightened_while_accelerating_is_no_step_of_acceleration(
     assert max(om) <= 3.9 * 1.02  # never faster than it was asked
 
 
+@cache
+def after_a_2s_turn() -> Rig:
+    """A rig that has flown a 2 s coordinated turn (the start of each test below: flown once
+    a worker; each test goes on from a fork of it, never from this rig itself)."""
+    r = Rig()
+    r.fly(maneuver("coordinated_turn", duration_s=2.0))
+    return r
+
+
+def test_a_forked_rig_goes_on_exactly_like_the_original():
+    """Rig.fork, which the tests below and tests/test_wire_fuzz.py and
+    tests/test_ride_through.py start from, changes nothing: the fork and the rig it was
+    forked from, driven alike, send the drives bit for bit the same (and alter nothing of
+    each other), whether the source goes on or falls silent, or cueing stalls (ride-through,
+    brake) and resumes."""
+    a = Rig()
+    a.load(maneuver("coordinated_turn", duration_s=3.0))
+    for _ in range(600):
+        a.step_real()
+    b = a.fork()
+    n = len(a.out)
+    for r in (a, b):
+        for _ in range(300):
+            r.step_real()
+        for _ in range(150):
+            r.step_real(source_alive=False)
+        for _ in range(150):
+            r.step(None, cueing_alive=False)
+        for _ in range(400):
+            r.step_real()
+    assert len(a.out) == len(b.out) > n + 950 and len(a.motion) == len(b.motion)
+    assert [x.encode() for x in a.out] == [x.encode() for x in b.out]
+    assert [x.encode() for x in a.motion] == [x.encode() for x in b.motion]
+    assert a.out[:n] == b.out[:n] and all(x is y for x, y in zip(a.out[:n], b.out[:n], strict=True))
+    assert a.drv.counters == b.drv.counters and a.cue.counters == b.cue.counters
+    assert a.drv.events == b.drv.events and a.drv.counters["long_ride_throughs"] == 1  # rode, then braked
+    assert a.cue is not b.cue and a.drv is not b.drv and a.cfg is not b.cfg
+
+
 @pytest.mark.parametrize("field", ["p", "Omega", "wheels", "horizon"])
 def test_a_nan_handed_over_in_process_is_refused_wherever_it_sits(field):
     """The fused control process hands commands over without decoding them: a NaN after
     the first element of a vector (which ``max`` passes over) is refused all the same."""
     import dataclasses
 
-    r = Rig()
-    r.fly(maneuver("coordinated_turn", duration_s=2.0))
+    r = after_a_2s_turn().fork()
     cmd = r.motion[-1]
     assert cmd.horizon_step_s > 0.0
     vals = list(getattr(cmd, field))
@@ -560,8 +608,7 @@ def test_a_malformed_command_handed_over_in_process_is_refused_not_followed(chan
     last good command kept, and the watchdog rides and brakes as ever."""
     import dataclasses
 
-    r = Rig()
-    r.fly(maneuver("coordinated_turn", duration_s=2.0))
+    r = after_a_2s_turn().fork()
     cmd = r.motion[-1]
     header = dataclasses.replace(cmd.header, seq=cmd.header.seq + 1)
     bad = dataclasses.replace(cmd, **change, header=header)

@@ -7,6 +7,7 @@ within the limits, and once the attack stops the platform follows the real sourc
 from __future__ import annotations
 
 import struct
+from functools import cache
 
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
@@ -52,16 +53,25 @@ EVENT = st.one_of(
 )
 
 
-@settings(max_examples=14, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True,
-          phases=[Phase.explicit, Phase.reuse, Phase.generate, Phase.target])
-@given(st.lists(EVENT, min_size=1, max_size=40), st.integers(0, 1))
-def test_nothing_on_the_wire_takes_the_platform_out_of_its_limits(events, where):
+@cache
+def flying(where: int) -> Rig:
+    """1.5 s into the real source's flight, before any attack: the same for every example
+    with this manoeuvre, so flown once a worker; each example attacks a fork of it
+    (Rig.fork; tests/test_runtime.py::test_a_forked_rig_goes_on_exactly_like_the_original)."""
     r = Rig()
     # manoeuvres whose commands the drives can follow exactly (no step of angular
     # acceleration beyond the drives' jerk limit), so that "follows again" can be exact
     r.load(maneuver(("coordinated_turn", "surge_step")[where], duration_s=30.0))
     for _ in range(1500):
         r.step_real()
+    return r
+
+
+@settings(max_examples=14, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True,
+          phases=[Phase.explicit, Phase.reuse, Phase.generate, Phase.target])
+@given(st.lists(EVENT, min_size=1, max_size=40), st.integers(0, 1))
+def test_nothing_on_the_wire_takes_the_platform_out_of_its_limits(events, where):
+    r = flying(where).fork()
     for ev in events:
         kind = ev[0]
         if kind == "vehicle":
