@@ -117,7 +117,7 @@ def test_every_field_has_a_dotted_path_a_unit_and_the_schema_bounds(fields):
     assert by["gantry.limits.position_m.2"]["exclusiveMinimum"] == 0
     assert by["conditioning.max_body_rate_rad_s"]["unit"] == "rad/s"  # from the description's [..]
     assert by["cueing.mode"]["kind"] == "select" and by["cueing.mode"]["options"] == ["classical", "unlimited",
-                                                                                      "attitude"]
+                                                                                      "attitude", "mpc"]
     assert by["zenoh.listen"]["kind"] == "list" and not by["zenoh.listen"]["live"]
     assert by["source.realtime"]["kind"] == "bool" and by["api.token_file"]["nullable"]
     assert "platform_id" not in by
