@@ -54,11 +54,10 @@ def main(argv: list[str] | None = None) -> int:
         table[name] = row
         cl = row["classical"]
 
-        def ratio(m: str) -> str:
-            return " / ".join("-" if cl[k] == 0 else f"{row[m][k] / cl[k]:.2f}" for k in KEYS)
-
-        print(f"| {name} | {cl[KEYS[0]]:.3f} / {cl[KEYS[1]]:.2f} / {cl[KEYS[2]]:.1f} | {ratio('unlimited')} | "
-              f"{ratio('mpc')} |", flush=True)
+        ratios = {m: " / ".join("-" if cl[k] == 0 else f"{row[m][k] / cl[k]:.2f}" for k in KEYS)
+                  for m in ("unlimited", "mpc")}
+        print(f"| {name} | {cl[KEYS[0]]:.3f} / {cl[KEYS[1]]:.2f} / {cl[KEYS[2]]:.1f} | {ratios['unlimited']} | "
+              f"{ratios['mpc']} |", flush=True)
     if a.json:
         Path(a.json).write_text(json.dumps(table, indent=2))
     return 0
