@@ -155,6 +155,8 @@ class CueingEngine:
         self._u_w = np.empty(10)
         self._st_w, self._fz_w, self._row_w = np.empty_like(self.st), np.empty_like(self.fz), np.empty_like(self.out)
         self.pl = np.zeros(N_PLAN)
+        # a fresh planner: a request made before the reset (a recovery) is never taken after it
+        self.mpc = None
         self._start_mpc(self._mpc_design)
 
     def _start_mpc(self, d: MpcDesign | None) -> None:
