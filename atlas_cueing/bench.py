@@ -28,23 +28,28 @@ def _mixed_recording(minutes: float = 10.0) -> VehicleRecording:
     return VehicleRecording(np.concatenate(t), np.concatenate(f), np.concatenate(w), np.concatenate(q))
 
 
-def bench_tick(cfg: PlatformConfig, n: int = 20000) -> dict[str, float]:
-    """Cueing plus kinematics for one tick through the streaming path, in one process."""
-    rec = maneuver("coordinated_turn")
-    eng = CueingEngine(cfg)
-    dt = eng.dt
+def _timed_ticks(eng: CueingEngine, rec: VehicleRecording, n: int, after=None) -> np.ndarray:
+    """Each of n streaming ticks of ``eng`` over ``rec`` timed alone [us], the first 100
+    left out; ``after()`` runs between ticks, untimed."""
     times = np.empty(n)
     j = 0
     pc = time.perf_counter_ns
     for k in range(n):
-        tau = k * dt
+        tau = k * eng.dt
         while j < len(rec) and rec.t[j] <= tau:
             eng.push(rec.t[j], rec.f_B[j], rec.w_B[j], rec.q_NB[j])
             j += 1
         t0 = pc()
         eng.tick(tau)
         times[k] = pc() - t0
-    times = times[100:] / 1000.0
+        if after is not None:
+            after()
+    return times[100:] / 1000.0
+
+
+def bench_tick(cfg: PlatformConfig, n: int = 20000) -> dict[str, float]:
+    """Cueing plus kinematics for one tick through the streaming path, in one process."""
+    times = _timed_ticks(CueingEngine(cfg), maneuver("coordinated_turn"), n)
     return {"p50": float(np.percentile(times, 50)), "p99": float(np.percentile(times, 99))}
 
 
@@ -96,22 +101,9 @@ def bench_mpc(cfg: PlatformConfig, n: int = 20000) -> dict:
     apart, each plan (the nominal run ahead and the OSQP solve, a worker's job live)."""
     c = cfg.model_copy(deep=True)
     c.cueing.mode = "mpc"
-    rec = maneuver("coordinated_turn")
     solver = _DeferredSolver()
     eng = CueingEngine(c, mpc_solver=solver)
-    times = np.empty(n)
-    j = 0
-    pc = time.perf_counter_ns
-    for k in range(n):
-        tau = k * eng.dt
-        while j < len(rec) and rec.t[j] <= tau:
-            eng.push(rec.t[j], rec.f_B[j], rec.w_B[j], rec.q_NB[j])
-            j += 1
-        t0 = pc()
-        eng.tick(tau)
-        times[k] = pc() - t0
-        solver.work()
-    times = times[100:] / 1000.0
+    times = _timed_ticks(eng, maneuver("coordinated_turn"), n, solver.work)
     plan = np.array(solver.plan_s[5:]) * 1e3
     assert eng.mpc is not None
     return {"tick_us": {"p50": float(np.percentile(times, 50)), "p99": float(np.percentile(times, 99)),
