@@ -434,6 +434,10 @@ class PlatformConfig(_Model):
         if m.latency_s >= m.solve_every_s:
             raise ValueError(f"cueing.mpc.latency_s: {m.latency_s:g} s must be shorter than solve_every_s "
                              f"({m.solve_every_s:g} s): a plan is followed before the next is made")
+        if m.steps * m.step_s < 2.0 * (m.max_plan_age_s + m.latency_s):
+            raise ValueError(f"cueing.mpc: the horizon (steps x step_s = {m.steps * m.step_s:g} s) is shorter than "
+                             f"twice max_plan_age_s + latency_s ({m.max_plan_age_s + m.latency_s:g} s): a plan must "
+                             "last well past the oldest it may be followed at")
         if m.max_plan_age_s < m.solve_every_s + m.latency_s:
             raise ValueError(f"cueing.mpc.max_plan_age_s: {m.max_plan_age_s:g} s is shorter than a solve period "
                              "and its latency: every plan would be too old")

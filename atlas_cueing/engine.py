@@ -30,6 +30,7 @@ from .washout import (
     P_MODE,
     S_BLEND,
     S_INIT,
+    S_MPC_FB_ON,
     WashoutDesign,
     design,
     preset_pose,
@@ -315,7 +316,9 @@ class CueingEngine:
         self._start_mpc(p.mpc)
         if was is not None and self.mpc is not None and self.mpc is not was:
             # a retune within the mpc mode: the plan in force is followed on (its own table
-            # says its steps), the new planner's first plan takes over from it
+            # says its steps) and the new planner's first plan takes over from its state.
+            # (Through the fallback's hand-over instead, a change of a weight alone pushed
+            # heave to 0.48 m/s^2, against 0.2 either way on its own.)
             self.mpc.last_plan_k = self.mpc.k
 
     def reconfigure(self, cfg: PlatformConfig) -> None:

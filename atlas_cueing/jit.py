@@ -52,6 +52,12 @@ def compiled(fn: F) -> F:
     return njit(cache=True, error_model="numpy")(fn)  # type: ignore[return-value]
 
 
+def compiled_nogil(fn: F) -> F:
+    """``compiled``, releasing the GIL while it runs: for work on a worker thread beside the
+    control thread (the mpc mode's nominal run ahead)."""
+    return njit(cache=True, error_model="numpy", nogil=True)(fn)  # type: ignore[return-value]
+
+
 #: Magnitudes below this are flushed to zero in filter, limiter and Kalman states. Decaying
 #: states otherwise sink into subnormal floats, on which every operation costs ~100 cycles
 #: (a replay slowed 3x by it); 1e-150 of any SI quantity here is physically nothing.

@@ -48,6 +48,7 @@ the tests a plan is solved at once (:class:`SyncSolver`); a live stage solves in
 from __future__ import annotations
 
 import collections
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -58,7 +59,7 @@ from .conditioning import sample_segment
 from .config import PlatformConfig
 from .filters import tdf2_step, zoh
 from .frames import G0, qexp, qmul, qnormalize, qrotate, qrotate_inv
-from .jit import compiled
+from .jit import compiled_nogil
 from .washout import (
     F_RATE,
     L_STEP_TICKS,
@@ -224,6 +225,7 @@ class MpcDesign:
     c_slices: tuple[slice, ...]   # per axis: its state-bound rows
     om_rows: tuple[np.ndarray, ...]  # per horizontal axis: the rows of its tilt-rate bound
     bounds: tuple[np.ndarray, ...]   # per axis: |p|, |v|, |a| (|om|) as planned (margin off)
+    Gc: tuple[np.ndarray, ...]       # per axis: the state-bound rows' response to U (unscaled)
     limits: np.ndarray     # (5,): |j_x|, |j_y|, |j_z|, |alpha| bounds, as planned
     vestibular: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # Ao, Bo, Ac, Bc (continuous)
     scale: np.ndarray      # U = scale * U'
@@ -239,7 +241,10 @@ def design_mpc(cfg: PlatformConfig) -> MpcDesign:
     hor, ver = axis_models(cfg)
     w = m.weights
     c = m.limit_fraction
-    R_tilt = math.radians(cfg.cueing.tilt.rate_limit_deg_s)
+    # each horizontal tilt rate within R / sqrt(2), so that the rate of the tilt as a whole,
+    # |(om_x, om_y)|, stays within the tilt rate limit R, as the unlimited mode's does (a box of
+    # R per axis let a diagonal demand tilt at 1.4 R, above the canal threshold for seconds)
+    R_tilt = math.radians(cfg.cueing.tilt.rate_limit_deg_s) / math.sqrt(2.0)
     alpha_max = math.radians(m.tilt_acceleration_limit_deg_s2)
     (Ao, Bo, Co), (Ac, Bc, Cc) = vestibular_models(cfg)
 
@@ -250,6 +255,7 @@ def design_mpc(cfg: PlatformConfig) -> MpcDesign:
     # holds errors no motion removes (a sustained |f| != g on heave), and weighting it there
     # would hold the gantry off home to offset them
     blocks_P, blocks_A, Fq, Fc, lo, hi, u_sl, c_sl, om_rows, bounds = [], [], [], [], [], [], [], [], [], []
+    G_rows: list[np.ndarray] = []
     u0 = c0 = 0
     for axis in range(3):
         md = hor if axis < 2 else ver
@@ -273,6 +279,7 @@ def design_mpc(cfg: PlatformConfig) -> MpcDesign:
             for r_i, r in enumerate(rows):
                 sel[k * len(rows) + r_i, k * nx + r] = 1.0
         Fc.append(sel @ np.hstack([Sx, Sd]))
+        G_rows.append(sel @ Su)
         b = np.array([c * lim.position_m[axis], c * lim.velocity_m_s[axis], c * lim.acceleration_m_s2[axis]]
                      + ([R_tilt] if axis < 2 else []))
         ub = np.array([c * lim.jerk_m_s3[axis], alpha_max][:nu])
@@ -304,7 +311,7 @@ def design_mpc(cfg: PlatformConfig) -> MpcDesign:
         max_age_ticks=ticks(m.max_plan_age_s),
         max_tilt_rad=math.radians(m.max_tilt_deg), models=(hor, hor, ver), P=P, A=A, Fq=tuple(Fq), Fc=tuple(Fc),
         lo=np.concatenate(lo), hi=hi_all, u_slices=tuple(u_sl), c_slices=tuple(c_sl), om_rows=tuple(om_rows),
-        bounds=tuple(bounds),
+        bounds=tuple(bounds), Gc=tuple(G_rows),
         limits=np.array([c * lim.jerk_m_s3[0], c * lim.jerk_m_s3[1], c * lim.jerk_m_s3[2], alpha_max, alpha_max]),
         vestibular=(Ao, Bo, Ac, Bc), scale=S, row_scale=rs, n_u=u0)
 
@@ -316,6 +323,7 @@ class PlanRequest:
     :meth:`complete` (the solver's thread) runs the nominal ahead and sets x0, om0, r."""
 
     apply_k: int
+    driver: int         # the serial of the driver (one per design) that made it
     st: np.ndarray
     fz: np.ndarray
     seg: np.ndarray
@@ -359,6 +367,7 @@ class PlanResult:
     status: str
     solve_s: float
     iterations: int = 0
+    driver: int = -1
 
 
 class MpcSolver:
@@ -399,6 +408,11 @@ class MpcSolver:
         return q, lo * d.row_scale, hi * d.row_scale
 
     def solve(self, req: PlanRequest) -> PlanResult:
+        res = self._solve(req)
+        res.driver = req.driver
+        return res
+
+    def _solve(self, req: PlanRequest) -> PlanResult:
         """A plan, or none (``table`` None) with the reason in ``status``. A solution is
         taken when its inputs, rolled out through the model on their own, keep every bound
         (the QP's lie ``BOUND_MARGIN`` inside): then also one that OSQP left inexact or at
@@ -425,15 +439,13 @@ class MpcSolver:
             return PlanResult(req.apply_k, None, f"{status}: an input beyond its bound", t, it)
         np.clip(table, -d.limits, d.limits, out=table)
         for axis in range(3):
-            md = d.models[axis]
             u = np.column_stack([table[:, axis], table[:, 3 + axis]]) if axis < 2 else table[:, 2:3]
-            D = self.demand(req, axis)
-            xk = req.x0[axis]
-            for k in range(d.N):
-                xk = md.Ad @ xk + md.Bd @ u[k] + md.Ed @ D[k]
-                v = [xk[0], xk[1], xk[2]] + ([xk[4] + req.om0[axis]] if axis < 2 else [])
-                if (np.abs(v) > d.bounds[axis] * (1.0 + 1e-3) + 1e-9).any():
-                    return PlanResult(req.apply_k, None, f"{status}: a bound not kept", t, it)
+            z = np.concatenate([req.x0[axis], self.demand(req, axis).ravel()])
+            y = d.Fc[axis] @ z + d.Gc[axis] @ u.ravel()
+            if axis < 2:
+                y[3::4] += req.om0[axis]  # om = om0 + (om - om0)
+            if (np.abs(y) > np.tile(d.bounds[axis], d.N) * (1.0 + 1e-3) + 1e-9).any():
+                return PlanResult(req.apply_k, None, f"{status}: a bound not kept", t, it)
         return PlanResult(req.apply_k, table, status, t, it)
 
 
@@ -457,7 +469,7 @@ class SyncSolver:
         pass
 
 
-@compiled
+@compiled_nogil
 def _nominal(seg: np.ndarray, tau: float, dt: float, u: np.ndarray, st: np.ndarray, fb: np.ndarray,
              fa: np.ndarray, fz: np.ndarray, step_ticks: int, r: np.ndarray) -> None:
     """r[k] = R_nom f_B + g_W at the middle of step k (module doc): from the state ``st``
@@ -506,6 +518,9 @@ def tilt_from_level(st: np.ndarray) -> float:
     return math.acos(min(1.0, max(-1.0, 1.0 - 2.0 * (q1 * q1 + q2 * q2))))
 
 
+_DRIVERS = itertools.count()
+
+
 @dataclass
 class MpcDriver:
     """The planner's side of the engine's ticks: makes requests, takes plans, decides the
@@ -513,6 +528,7 @@ class MpcDriver:
 
     design: MpcDesign
     solver: object = field(default_factory=SyncSolver)  # submit(design, request), take(apply_k)
+    serial: int = field(default_factory=lambda: next(_DRIVERS))
     k: int = 0
     pending: int | None = None
     last_plan_k: int = -(1 << 40)
@@ -527,7 +543,10 @@ class MpcDriver:
         d = self.design
         if self.pending is not None and self.pending <= self.k:
             res = self.solver.take(self.pending)  # type: ignore[attr-defined]
-            self.pending = None
+            due, self.pending = self.pending, None
+            if res is not None and (res.apply_k != due or res.driver != self.serial):
+                res = None  # another request's, or a plan of the design before a retune
+                self.counters["mpc_foreign"] += 1
             if res is None:
                 self.counters["mpc_late"] += 1
             else:
@@ -587,8 +606,8 @@ class MpcDriver:
             return
         st_w, fz_w = st.copy(), fz.copy()
         ahead(d.latency_ticks, st_w, fz_w)
-        req = PlanRequest(k + d.latency_ticks, st_w, fz_w, seg.copy(), fb, fa, tau + d.latency_ticks * dt, dt,
-                          d.step_ticks, d.N, *d.vestibular)
+        req = PlanRequest(k + d.latency_ticks, self.serial, st_w, fz_w, seg.copy(), fb, fa,
+                          tau + d.latency_ticks * dt, dt, d.step_ticks, d.N, *d.vestibular)
         self.pending = req.apply_k
         self.counters["mpc_requests"] += 1
         self.solver.submit(d, req)  # type: ignore[attr-defined]

@@ -60,13 +60,13 @@ class ThreadSolver:
                 assert self._waiting is not None
                 design, req = self._waiting
                 self._waiting = None
-            s = solvers.get(id(design))
-            if s is None or s.d is not design:
-                solvers.clear()  # one design at a time: a retune's new QP replaces the old
-                s = solvers[id(design)] = MpcSolver(design)
-            try:
+            try:  # a failed setup or solve is no plan, never a dead worker
+                s = solvers.get(id(design))
+                if s is None or s.d is not design:
+                    solvers.clear()  # one design at a time: a retune's new QP replaces the old
+                    s = solvers[id(design)] = MpcSolver(design)
                 res = s.solve(req)
-            except Exception as err:  # a failed solve is no plan, never a dead stage
-                res = PlanResult(req.apply_k, None, f"solver error: {err}", 0.0)
+            except Exception as err:
+                res = PlanResult(req.apply_k, None, f"solver error: {err}", 0.0, driver=req.driver)
             with self._cv:
                 self._done = res

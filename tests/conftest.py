@@ -66,7 +66,7 @@ def paper45_yaml(tmp_path: Path) -> Path:
 #: for ~15 s). The order of the rest is unchanged; every test stays independent of order.
 LONGEST_FIRST = (
     "tests/test_wire_fuzz.py::test_nothing_on_the_wire_takes_the_platform_out_of_its_limits",
-    "tests/test_mpc.py::test_the_mpc_mode_keeps_every_gantry_limit_on_the_manoeuvres",
+    "tests/test_mpc.py::test_on_the_manoeuvres_the_plans_keep_their_limits_and_the_gantry_follows_them",
     "tests/test_mpc.py::test_a_sustained_surge_gives_the_filter_modes_tilt_within_1_deg_and_the_gantry_home",
     "tests/test_api_schemathesis.py::test_schemathesis_all_checks_pass_against_the_live_openapi",
     "tests/test_cli_cueing.py::test_bench_json_reports_tick_and_batch",

@@ -4,6 +4,7 @@ onset, and the batch replay equal to the streaming engine."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -17,7 +18,7 @@ from atlas_cueing.frames import G0
 from atlas_cueing.maneuvers import maneuver
 from atlas_cueing.mpc import MpcSolver, PlanRequest, SyncSolver, design_mpc
 from atlas_cueing.perception import cockpit_signals, evaluate, perceived
-from atlas_cueing.washout import C_A, C_OM, C_P, C_Q, C_V, S_MPC_FB
+from atlas_cueing.washout import C_A, C_OM, C_P, C_Q, C_V, S_MPC_A, S_MPC_FB, S_MPC_FB_ON, S_MPC_P
 
 DT = 1e-3
 
@@ -55,7 +56,7 @@ def test_every_plan_keeps_the_gantry_and_tilt_limits_on_random_states_and_demand
     tilt rate limit, at every node."""
     lim, m = CFG.gantry.limits, CFG.cueing.mpc
     c = m.limit_fraction
-    R = math.radians(CFG.cueing.tilt.rate_limit_deg_s)
+    R = math.radians(CFG.cueing.tilt.rate_limit_deg_s) / math.sqrt(2.0)  # per axis: |om| <= R in all
     f = st.floats(-1.0, 1.0)
     x0 = []
     for ax in range(3):
@@ -73,7 +74,7 @@ def test_every_plan_keeps_the_gantry_and_tilt_limits_on_random_states_and_demand
     r = np.column_stack([np.full(N, data.draw(f) * 0.6 * G0), np.full(N, data.draw(f) * 0.6 * G0),
                          np.full(N, data.draw(f) * 3.0)])
     r += np.cumsum(np.array([[data.draw(f) * 0.05 for _ in range(3)]] * N), axis=0)  # a drift over the horizon
-    req = PlanRequest(0, np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1), 0.0, DT,
+    req = PlanRequest(0, -1, np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1), np.zeros(1), 0.0, DT,
                       DESIGN.step_ticks, N, *DESIGN.vestibular, x0=tuple(x0), om0=om0, r=r)
     res = MpcSolver(DESIGN).solve(req)
     assert res.table is not None, res.status
@@ -213,18 +214,37 @@ def test_the_batch_replay_equals_the_streaming_engine_to_the_solvers_tolerance()
     assert np.abs(a - b).max() < 1e-4
 
 
-def test_the_mpc_mode_keeps_every_gantry_limit_on_the_manoeuvres():
-    lim = CFG.gantry.limits
-    for name in ("aileron_roll", "loop", "negative_g"):
-        out = replay(CFG, maneuver(name, duration_s=20.0))
-        for i, L in enumerate(lim.position_m):
-            assert np.abs(out[:, 1 + C_P + i]).max() <= L
-            assert np.abs(out[:, 1 + C_V + i]).max() <= lim.velocity_m_s[i] * (1 + 1e-9)
-            assert np.abs(out[:, 1 + C_A + i]).max() <= lim.acceleration_m_s2[i] * (1 + 1e-9)
+def test_on_the_manoeuvres_the_plans_keep_their_limits_and_the_gantry_follows_them():
+    """Beyond the limits the workspace manager keeps in every mode: the plan itself stays
+    within limit_fraction of the gantry's limits (2 % between its nodes, where it is not
+    constrained), the command follows it (the workspace manager seldom has to step in: a
+    centimetre at most, in the -1 g of negative_g, where its braking curve, A/2 after a
+    jerk ramp, is more cautious than the plan's), and the last-resort clamp never acts."""
+    lim, c = CFG.gantry.limits, CFG.cueing.mpc.limit_fraction
+    bound = c * np.array([*lim.position_m, *lim.velocity_m_s, *lim.acceleration_m_s2]) * 1.02
+    for name, max_dev in (("aileron_roll", 0.002), ("loop", 0.002), ("negative_g", 0.02)):
+        rec = maneuver(name, duration_s=20.0)
+        eng = CueingEngine(CFG)
+        j, dev, peak, following = 0, 0.0, np.zeros(9), 0
+        for k in range(int(rec.t[-1] / DT)):
+            while j < len(rec) and rec.t[j] <= k * DT + 1e-12:
+                eng.push(rec.t[j], rec.f_B[j], rec.w_B[j], rec.q_NB[j])
+                j += 1
+            plan = eng.st[S_MPC_P:S_MPC_A + 3].copy() if eng.st[S_MPC_FB_ON] < 0.5 else None
+            row = eng.tick(k * DT)
+            if plan is not None:
+                following += 1
+                dev = max(dev, float(np.abs(row[C_P:C_P + 3] - plan[:3]).max()))
+                peak = np.maximum(peak, np.abs(plan))
+        assert following > 0.95 * k, name
+        assert (peak <= bound).all(), (name, peak, bound)
+        assert dev <= max_dev, (name, dev)
+        assert eng.clamp_count == 0
 
 
 @pytest.mark.parametrize(("field", "value", "words"), [
     ("latency_s", 0.02, "shorter than solve_every_s"),
+    ("max_plan_age_s", 1.0, "shorter than twice"),
     ("max_plan_age_s", 0.02, "shorter than a solve period"),
 ])
 def test_an_mpc_config_that_cannot_work_is_refused_with_the_field_named(field, value, words):
@@ -234,3 +254,95 @@ def test_an_mpc_config_that_cannot_work_is_refused_with_the_field_named(field, v
     data["cueing"]["mpc"][field] = value
     with pytest.raises(ConfigError, match=words):
         parse_config(data)
+
+
+def test_a_diagonal_demand_tilts_no_faster_than_the_tilt_rate_limit():
+    """A sustained 0.25 g forward and 0.25 g to the right: the cockpit tilts about a
+    diagonal axis; the rate of the tilt as a whole stays within tilt.rate_limit_deg_s (as
+    the unlimited mode's does), not sqrt(2) times it."""
+    t = np.arange(0.0, 20.0, 1 / 120)
+    ramp = np.clip((t - 1.0) / 0.5, 0.0, 1.0)
+    f = np.column_stack([0.25 * G0 * ramp, 0.25 * G0 * ramp, np.full_like(t, -G0)])
+    rec = VehicleRecording(t=t, f_B=f, w_B=np.zeros((len(t), 3)), q_NB=np.tile([1.0, 0, 0, 0], (len(t), 1)))
+    out = replay(CFG, rec)
+    rate = np.linalg.norm(out[:, 1 + C_OM:1 + C_OM + 3], axis=1)
+    assert np.degrees(rate.max()) <= CFG.cueing.tilt.rate_limit_deg_s * 1.01, np.degrees(rate.max())
+
+
+@pytest.mark.parametrize("change", ["weights", "grid"])
+def test_a_live_retune_within_the_mpc_mode_gives_no_gantry_jolt(change):
+    """Mid-turn a new planner takes over (a weight; or the horizon's grid, 15 x 0.1 s ->
+    30 x 0.05 s): the plan in force is followed on and the new planner's first plan starts
+    from its state, so the gantry's acceleration stays within 0.05 m/s^2 of what either
+    config asks on its own. (A longer horizon is another matter: its planner holds heave at
+    another place, and a live change moves it there: docs/cueing.md.)"""
+    new = mpc_config(step_s=0.05, steps=30) if change == "grid" else mpc_config()
+    if change == "weights":
+        new.cueing.mpc.weights.specific_force = 50.0
+    rec = maneuver("coordinated_turn", duration_s=12.0)
+    eng = CueingEngine(CFG)
+    rows = []
+    j = 0
+    for k in range(int(rec.t[-1] / DT)):
+        while j < len(rec) and rec.t[j] <= k * DT + 1e-12:
+            eng.push(rec.t[j], rec.f_B[j], rec.w_B[j], rec.q_NB[j])
+            j += 1
+        if k == 6000:
+            eng.reconfigure(new)
+        rows.append(eng.tick(k * DT).copy())
+    rows = np.array(rows)
+    alone = max(np.abs(replay(c, rec)[5000:, 1 + C_A:1 + C_A + 3]).max() for c in (CFG, new))
+    assert np.abs(rows[5000:, C_A:C_A + 3]).max() <= alone + 0.05, (np.abs(rows[5000:, C_A:C_A + 3]).max(), alone)
+    assert eng.mpc.counters["mpc_plans"] >= 290  # the new planner's plans taken from the first
+
+
+def test_the_live_worker_takes_only_its_own_requests_plan_and_survives_a_failing_setup():
+    """The cueing stage's worker (a thread): a plan is handed out only for the tick it was
+    asked for; a plan of a planner before a retune is refused by the new one; an exception
+    while the QP is set up is a failed plan, and the worker goes on."""
+    import threading
+    import time as _time
+
+    from atlas_cueing.mpc import MpcDriver
+    from atlas_cueing_services.mpc_worker import ThreadSolver
+
+    eng = CueingEngine(CFG)  # a request from a real engine state
+    rec = maneuver("coordinated_turn", duration_s=1.0)
+    for k in range(40):
+        eng.push(rec.t[k], rec.f_B[k], rec.w_B[k], rec.q_NB[k])
+        eng.tick(k * DT)
+    ws = ThreadSolver()
+    try:
+        d = eng.mpc.design
+        old, new = MpcDriver(d, ws), MpcDriver(d, ws)
+        st_w, fz_w = eng.st.copy(), eng.fz.copy()
+        req = PlanRequest(100, old.serial, st_w, fz_w, eng.conditioner.segment.copy(), eng.fb, eng.fa, 0.1, DT,
+                          d.step_ticks, d.N, *d.vestibular)
+        ws.submit(d, req)
+        deadline = _time.monotonic() + 30
+        while ws._done is None and _time.monotonic() < deadline:
+            _time.sleep(0.001)
+        assert ws.take(99) is None  # another tick's
+        res = ws.take(100)
+        assert res is not None and res.table is not None and res.driver == old.serial
+        # the new planner (after a retune) refuses the old planner's plan for its tick
+        ws._done = res
+        new.pending, new.k = 100, 100
+        st = eng.st.copy()
+        new.before_tick(st, eng.pl.copy(), np.zeros(3))
+        assert new.counters["mpc_foreign"] == 1 and new.counters["mpc_plans"] == 0
+        # a design whose QP cannot be set up: a failed plan, and the worker still solves
+        bad = dataclasses.replace(d, n_u=d.n_u + 1)  # q's size is not the QP's: OSQP refuses the setup
+        ws.submit(bad, dataclasses.replace(req, apply_k=200))
+        while (ws._done is None or ws._done.apply_k != 200) and _time.monotonic() < deadline:
+            _time.sleep(0.001)
+        r = ws.take(200)
+        assert r is not None and r.table is None and "solver error" in r.status
+        assert any(t.name == "mpc-solver" and t.is_alive() for t in threading.enumerate())
+        ws.submit(d, dataclasses.replace(req, apply_k=300, x0=()))
+        while (ws._done is None or ws._done.apply_k != 300) and _time.monotonic() < deadline:
+            _time.sleep(0.001)
+        r = ws.take(300)
+        assert r is not None and r.table is not None
+    finally:
+        ws.close()
