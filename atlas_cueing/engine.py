@@ -30,7 +30,6 @@ from .washout import (
     P_MODE,
     S_BLEND,
     S_INIT,
-    S_MPC_FB_ON,
     WashoutDesign,
     design,
     preset_pose,
