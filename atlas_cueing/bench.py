@@ -53,15 +53,15 @@ def bench_tick(cfg: PlatformConfig, n: int = 20000) -> dict[str, float]:
     return {"p50": float(np.percentile(times, 50)), "p99": float(np.percentile(times, 99))}
 
 
-def bench_batch(cfg: PlatformConfig) -> float:
+def bench_batch(cfg: PlatformConfig, minutes: float = 10.0, repeats: int = 3) -> float:
     """Replay throughput [ticks/s]: ten minutes of mixed manoeuvres at 120 Hz into 1 kHz
     commands, filter design and conditioning included, best of three."""
-    rec = _mixed_recording(10.0)
+    rec = _mixed_recording(minutes)
     warm = VehicleRecording(rec.t[:200], rec.f_B[:200], rec.w_B[:200], rec.q_NB[:200])
     for _ in replay_chunks(cfg, warm):
         pass
     best = 0.0
-    for _ in range(3):
+    for _ in range(repeats):
         t0 = time.perf_counter()
         ticks = sum(len(c) for c in replay_chunks(cfg, rec))
         best = max(best, ticks / (time.perf_counter() - t0))
@@ -114,6 +114,10 @@ def bench_mpc(cfg: PlatformConfig, n: int = 20000) -> dict:
             "counters": dict(eng.mpc.counters)}
 
 
-def run_bench(cfg: PlatformConfig) -> dict:
-    """The in-process figures (the pipeline's come from the service shells)."""
+def run_bench(cfg: PlatformConfig, quick: bool = False) -> dict:
+    """The in-process figures (the pipeline's come from the service shells). ``quick``: a
+    smoke run (a tenth of the ticks, one minute of replay once): rougher figures."""
+    if quick:
+        return {"tick_us": bench_tick(cfg, 3000), "batch_ticks_per_s": bench_batch(cfg, 1.0, 1),
+                "mpc": bench_mpc(cfg, 3000)}
     return {"tick_us": bench_tick(cfg), "batch_ticks_per_s": bench_batch(cfg), "mpc": bench_mpc(cfg)}

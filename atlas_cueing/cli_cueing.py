@@ -129,7 +129,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from .bench import run_bench
 
     cfg = _cfg(args)
-    result = run_bench(cfg)
+    result = run_bench(cfg, quick=args.quick)
     # The end-to-end figures need the service shells: the console script that has them
     # sets ``pipeline_bench`` on this command (the core never imports them).
     if args.no_pipeline:
@@ -192,6 +192,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--config")
     b.add_argument("--json", action="store_true")
     b.add_argument("--no-pipeline", action="store_true", help="skip the end-to-end Zenoh pipeline figures")
+    b.add_argument("--quick", action="store_true",
+                   help="a smoke run of the in-process figures: a tenth of the ticks, rougher numbers")
     b.add_argument("--duration", type=float, default=30.0, help="pipeline run length [s]")
     b.add_argument("--load", action="store_true",
                    help="measure the pipeline again beside one CPU hog per core (a second block, 'loaded')")

@@ -144,7 +144,8 @@ def test_evaluate_writes_metrics_and_plots_for_all_modes(tmp_path: Path):
 
 
 def test_bench_json_reports_tick_and_batch(tmp_path: Path):
-    r = cli("bench", "--json", "--no-pipeline", timeout=300)
+    # --quick: the same figures from a tenth of the ticks (the full run is `make bench`'s)
+    r = cli("bench", "--json", "--no-pipeline", "--quick", timeout=300)
     assert r.returncode == 0, r.stderr
     b = json.loads(r.stdout)
     assert b["tick_us"]["p50"] > 0 and b["tick_us"]["p99"] >= b["tick_us"]["p50"]

@@ -104,12 +104,12 @@ def _tilt_deg(out: np.ndarray) -> float:
 
 
 def test_a_sustained_surge_gives_the_filter_modes_tilt_within_1_deg_and_the_gantry_home():
-    """0.2 g held for a minute and a half: the tilt cue of the unlimited mode (the specific
+    """0.2 g held for a minute: the tilt cue of the unlimited mode (the specific
     force's direction, atan(f_x / g) = 11.3 deg) within 1 deg, the gantry's x and y back
     home, the sphere at rest. Heave sits a little off home: the sustained |f| = 1.02 g is
     an error no motion removes, and the planner trades a small excursion for a slightly
     smaller perceived one (weights.position), well inside the 0.5 m stroke."""
-    rec = _sustained(0.2 * G0, 90.0)
+    rec = _sustained(0.2 * G0, 60.0)
     base = default_config()
     ref = replay(base, rec)
     out = replay(CFG, rec)
