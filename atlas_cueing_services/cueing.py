@@ -43,7 +43,8 @@ class CueingStage(Stage):
     def __init__(self, *args, **kw) -> None:
         super().__init__(*args, **kw)
         # the mpc mode's plans are solved in a worker (idle in the other modes)
-        engine = CueingEngine(self.cfg, mpc_solver=ThreadSolver(self.cfg.stages.nice))
+        engine = CueingEngine(self.cfg, mpc_solver=ThreadSolver(self.cfg.stages.nice,
+                                                                 self.cfg.stages.realtime_priority))
         engine.warm_up()
         self.ctrl = CueingController(self.cfg, random.getrandbits(32), engine)
         self.lock = threading.Lock()

@@ -10,6 +10,7 @@ another is still being solved replaces the one waiting.
 
 from __future__ import annotations
 
+import os
 import threading
 
 from atlas_cueing.mpc import MpcDesign, MpcSolver, PlanRequest, PlanResult
@@ -17,15 +18,35 @@ from atlas_cueing.mpc import MpcDesign, MpcSolver, PlanRequest, PlanResult
 from .stage import background_thread_priority
 
 
-class ThreadSolver:
-    """``submit(design, request)`` / ``take(apply_k)`` (the engine's solver interface)."""
+def _real_time(priority: int) -> bool:
+    """SCHED_RR at ``priority`` for the calling thread; False if the process may not."""
+    if not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(priority))
+    except OSError:
+        return False
+    return True
 
-    def __init__(self, nice: int = 0) -> None:
+
+class ThreadSolver:
+    """``submit(design, request)`` / ``take(apply_k)`` (the engine's solver interface).
+
+    Priority: SCHED_RR one below the control path's (``realtime``), where the process may
+    have it. The worker holds the GIL while it runs Python (~1 ms a solve); at normal
+    scheduling, a busy machine could keep it off the CPU while the control thread, which
+    preempted it, waited for that GIL: a 50 ms stall of the cueing stage (one loop run of
+    tests/test_mpc_live.py; the drives braked). Just below the control path it is never
+    starved by other work and never preempts the ticks. Without real-time priority (0, or
+    no privilege): normal scheduling at ``nice``, like the retune worker."""
+
+    def __init__(self, nice: int = 0, realtime: int = 0) -> None:
         self._cv = threading.Condition()
         self._waiting: tuple[MpcDesign, PlanRequest] | None = None
         self._done: PlanResult | None = None
         self._stop = False
         self._nice = nice
+        self._realtime = realtime
         self._thread = threading.Thread(target=self._work, name="mpc-solver", daemon=True)
         self._thread.start()
 
@@ -49,7 +70,8 @@ class ThreadSolver:
         self._thread.join(timeout=2.0)
 
     def _work(self) -> None:
-        background_thread_priority(self._nice)  # planning is not the tick: it yields to it
+        if not (self._realtime > 1 and _real_time(self._realtime - 1)):
+            background_thread_priority(self._nice)
         solvers: dict[int, MpcSolver] = {}
         while True:
             with self._cv:
