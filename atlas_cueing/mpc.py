@@ -65,7 +65,6 @@ from .washout import (
     L_STEP_TICKS,
     L_STEPS,
     L_U,
-    N_PLAN,
     PLAN_INPUTS,
     S_A,
     S_CANAL,
@@ -465,9 +464,6 @@ class SyncSolver:
         r, self._result = self._result, None
         return r if r is not None and r.apply_k == apply_k else None
 
-    def close(self) -> None:
-        pass
-
 
 @compiled_nogil
 def _nominal(seg: np.ndarray, tau: float, dt: float, u: np.ndarray, st: np.ndarray, fb: np.ndarray,
@@ -618,7 +614,3 @@ class MpcDriver:
                 "solve_ms_p50": 1e3 * s[len(s) // 2] if s else None,
                 "solve_ms_max": 1e3 * s[-1] if s else None,
                 "iterations_max": max(self.iterations) if self.iterations else None}
-
-
-def empty_plan() -> np.ndarray:
-    return np.zeros(N_PLAN)

@@ -519,7 +519,7 @@ def _follow_plan(st: np.ndarray, pl: np.ndarray, prm: np.ndarray, ps: int, i: in
 
 
 @compiled
-def _mpc_end_of_tick(st: np.ndarray, pl: np.ndarray, prm: np.ndarray, ps: int, full_fb: bool, q, f,
+def _mpc_end_of_tick(st: np.ndarray, pl: np.ndarray, prm: np.ndarray, ps: int, q, f,
                      out: np.ndarray, dap0: float, dap1: float, dt: float) -> None:
     """mpc mode, after the tick: the plan's tilt rates move on at the step's tilt
     accelerations, the fallback's blend moves on, and the vestibular models run on what
@@ -654,7 +654,7 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
     if mode == MPC:
         if st[S_MPC_FB_ON] > 0.5:
             st[S_MPC_GAP_SET] = 1.0
-        _mpc_end_of_tick(st, pl, prm, ps, full_fb, q_new, f, out, dap0, dap1, dt)
+        _mpc_end_of_tick(st, pl, prm, ps, q_new, f, out, dap0, dap1, dt)
 
     if st[S_BLEND] < 1.0:
         st[S_BLEND] = min(1.0, st[S_BLEND] + st[S_BLEND_STEP])
