@@ -119,3 +119,51 @@ def test_a_sustained_surge_still_gives_the_tilt_cue_within_one_degree():
     f_v = np.array([0.3 * G0, 0.0, -G0])
     ang = np.degrees(np.arccos(f_c @ f_v / (np.linalg.norm(f_c, axis=1) * np.linalg.norm(f_v))))
     assert ang.max() < 1.0
+
+
+def half_roll(T: float = 3.0, total: float = 12.0) -> VehicleRecording:
+    """A half roll to inverted flight in T seconds from t = 1 s (rate (1 - cos) shaped),
+    nothing but gravity on the vehicle (f_N = -g_N): its specific force turns with it in
+    body axes, f_B = R_BN (0, 0, -G0), until the pilot hangs in the straps."""
+    t = np.arange(0.0, total, 1.0 / 120.0)
+    x = np.clip((t - 1.0) / T, 0.0, 1.0)
+    phi = math.pi * (x - np.sin(2 * math.pi * x) / (2 * math.pi))
+    p = np.where((t > 1.0) & (t < 1.0 + T), math.pi / T * (1 - np.cos(2 * math.pi * x)), 0.0)
+    R_NB = Rotation.from_euler("x", phi[:, None])
+    f = R_NB.inv().apply([0.0, 0.0, -G0])
+    w = np.column_stack([p, np.zeros_like(t), np.zeros_like(t)])
+    q = R_NB.as_quat()
+    return VehicleRecording(t=t, f_B=f, w_B=w, q_NB=np.column_stack([q[:, 3], q[:, :3]]))
+
+
+def test_a_half_roll_to_inverted_is_followed_at_the_vehicles_rate():
+    """Where the vehicle's specific force turns with it (gravity alone), an unlimited sphere
+    can give the rotation 1:1 with no false force: the cockpit rolls with the vehicle, is
+    inverted within a second of it, and the pilot's "down" stays with the vehicle's. (The
+    tilt law alone, at the canal threshold, took 90 s to invert.)"""
+    rec = half_roll()
+    f_B = rec.f_B.copy()
+    out = replay(default_config(), rec)
+    t = out[:, 0]
+    w_x = cockpit_rate(out)[:, 0]
+    p = np.interp(t, rec.t, rec.w_B[:, 0])
+    assert np.corrcoef(p, w_x)[0, 1] > 0.9
+    # the roll the cockpit makes is the vehicle's, within a few degrees
+    assert abs(np.sum(w_x) * DT - math.pi) < math.radians(5)
+    f_c = cockpit_force(out)
+    f_v = np.column_stack([np.interp(t, rec.t, f_B[:, i]) for i in range(3)])
+    assert f_c[t > 5.0, 2].min() > 0.95 * G0  # inverted within a second of the vehicle
+    ang = np.degrees(np.arccos(np.einsum("ki,ki->k", f_c, f_v) / (np.linalg.norm(f_c, axis=1)
+                                                                 * np.linalg.norm(f_v, axis=1))))
+    assert ang[t > 5.0].max() < 3.0
+    assert ang.max() < 45.0  # during the roll: the follow lags by the tilt target's low-pass
+
+
+def test_a_coordinated_roll_is_not_followed():
+    """An aileron roll flown at 1 g in the seat: the force stays on body z, the rotation would
+    tilt gravity into the cockpit, so it is not followed (the onset only): the cockpit ends
+    within a few degrees of level."""
+    out = replay(default_config(), maneuver("aileron_roll", duration_s=12.0))
+    q = out[:, 1 + C_Q:1 + C_Q + 4]
+    tilt = np.degrees(2 * np.arccos(np.minimum(1.0, np.abs(q[:, 0]))))
+    assert tilt.max() < 10.0

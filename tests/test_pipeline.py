@@ -76,10 +76,12 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
         mesh.close()
     assert states, mesh.log_text()
     live = [c for c in motion if not c.flags & F_STALE_SOURCE]
-    # commands at the control rate, on the control-time grid: one a tick (this subscriber may
-    # miss one under load: the publisher drops rather than blocks; the seq says so)
+    # commands at the control rate, on the control-time grid: one a tick, each one's control
+    # time seq * DT (checked below). This subscriber may miss some under load (the publisher
+    # drops rather than blocks; the seq says so): 1.3 % in one loop run beside other work, so
+    # only a gross loss fails here
     seq = np.array([c.header.seq for c in motion])
-    assert np.all(np.diff(seq) >= 1) and len(motion) >= 0.995 * (seq[-1] - seq[0] + 1)
+    assert np.all(np.diff(seq) >= 1) and len(motion) >= 0.9 * (seq[-1] - seq[0] + 1)
     np.testing.assert_allclose(np.diff([c.t_s for c in motion]), np.diff(seq) * DT, atol=1e-9)
     # the live stage computed exactly what the core computes from the same input, pushed
     # when it arrived (source_seq + 1 samples before each tick). A tick not seen (this
