@@ -14,8 +14,9 @@ Modes (``cueing.mode``):
   seen in the cockpit, d_C = q_WC^* (-z_W), moves onto the low-passed specific force
   direction t_C at a rate min(k_c |angle|, tilt-rate limit), any attitude allowed,
   inverted included. The body rate is split into the part about d_C (yaw about the
-  vertical: followed 1:1, it never tilts gravity) and the rest (high-passed: it tilts
-  gravity). No Euler angles.
+  vertical: followed 1:1, it never tilts gravity), the tilting part that the specific
+  force's direction turns with (followed 1:1: a half roll to inverted, ``_follow_rate``)
+  and the rest (high-passed: it tilts gravity). No Euler angles.
 * ``attitude``: q_WC = q_NB, the sphere follows the vehicle 1:1.
 
 In every mode the gantry takes the rest: a_W = K_t (q_WC f_B q_WC^* + g_W), the

@@ -21,7 +21,7 @@ from atlas_cueing.maneuvers import maneuver
 from atlas_cueing.perception import evaluate
 from atlas_cueing.vehicle_io import read_vehicle_csv
 
-MANEUVERS = ("coordinated_turn", "surge_step", "aileron_roll", "loop", "yaw_spin")
+MANEUVERS = ("coordinated_turn", "surge_step", "aileron_roll", "loop", "yaw_spin", "negative_g")
 KEYS = ("angular_rmse_rad_s", "direction_rmse_deg", "false_cue_s")
 
 
