@@ -14,9 +14,8 @@ Modes (``cueing.mode``):
   seen in the cockpit, d_C = q_WC^* (-z_W), moves onto the low-passed specific force
   direction t_C at a rate min(k_c |angle|, tilt-rate limit), any attitude allowed,
   inverted included. The body rate is split into the part about d_C (yaw about the
-  vertical: followed 1:1, it never tilts gravity), the tilting part that the specific
-  force's direction turns with (followed 1:1: a half roll to inverted, ``_follow_rate``)
-  and the rest (high-passed: it tilts gravity). No Euler angles.
+  vertical: followed 1:1, it never tilts gravity) and the rest (high-passed: it tilts
+  gravity). No Euler angles.
 * ``attitude``: q_WC = q_NB, the sphere follows the vehicle 1:1.
 
 In every mode the gantry takes the rest: a_W = K_t (q_WC f_B q_WC^* + g_W), the
@@ -54,9 +53,8 @@ CLASSICAL, UNLIMITED, ATTITUDE, MPC = 0, 1, 2, 3
 # The constants are plain module-level ints: numba freezes them into the compiled tick.
 
 #: Filter bank slots (each axis i = 0, 1, 2 at slot + i)
-FILTERS = Layout("washout filters", [Field(k, 3) for k in ("pos", "vel", "acc", "tilt", "rate", "ang", "follow")])
-F_POS, F_VEL, F_ACC, F_TILT, F_RATE, F_ANG, F_FOLLOW = FILTERS.offsets(
-    "pos", "vel", "acc", "tilt", "rate", "ang", "follow")
+FILTERS = Layout("washout filters", [Field(k, 3) for k in ("pos", "vel", "acc", "tilt", "rate", "ang")])
+F_POS, F_VEL, F_ACC, F_TILT, F_RATE, F_ANG = FILTERS.offsets("pos", "vel", "acc", "tilt", "rate", "ang")
 N_FILTERS = FILTERS.size
 
 #: Parameter vector
@@ -103,7 +101,6 @@ STATE = Layout("washout state", [
     Field("mpc_gap_set", doc="1 once the gap of this fallback is taken"),
     Field("oto", 6, doc="otolith model state of the specific-force error in W, 2 per axis"),
     Field("canal", 6, doc="canal model state of the plan's tilt rates, 3 per horizontal axis"),
-    Field("tgt", 3, doc="unlimited mode: the tilt target t_C of the last tick (unit, cockpit axes)"),
 ], contiguous={"motion": ("p", "v", "a", "om"), "plan": ("mpc_p", "mpc_v", "mpc_a", "mpc_om")})
 S_Q, S_P, S_V, S_A, S_OM, S_TILT, S_INIT, S_CLAMPS = STATE.offsets(
     "q", "p", "v", "a", "om", "tilt", "init", "clamps")
@@ -112,7 +109,6 @@ S_PSI0, S_QOFF = STATE.offsets("psi0", "qoff")
 S_MPC_P, S_MPC_V, S_MPC_A, S_MPC_OM, S_MPC_K = STATE.offsets("mpc_p", "mpc_v", "mpc_a", "mpc_om", "mpc_k")
 S_MPC_FB, S_MPC_FB_ON, S_OTO, S_CANAL = STATE.offsets("mpc_fb", "mpc_fb_on", "oto", "canal")
 S_MPC_GAP, S_MPC_GAP_SET = STATE.offsets("mpc_gap", "mpc_gap_set")
-S_TGT = STATE.offsets("tgt")[0]
 INIT_FRESH, INIT_RUNNING, INIT_PRESET = 0.0, 1.0, 2.0
 N_STATE = STATE.size
 
@@ -200,9 +196,6 @@ def _design(cfg: PlatformConfig) -> WashoutDesign:
         f = flt.discretise(flt.lowpass2(ti.lp_wn_rad_s, ti.lp_zeta), dt, m, ti.lp_wn_rad_s)
         fs[f"tilt_lp_{ax}"] = f
         slots.append((F_TILT + i, f))
-        # the body rate through the same low-pass, to compare with the tilt target's turn
-        fs[f"follow_lp_{ax}"] = f
-        slots.append((F_FOLLOW + i, f))
     for i, ax in enumerate(("roll", "pitch", "yaw")):
         wn = ro.hp_wn_rad_s[i]
         hp = flt.highpass2(wn, ro.hp_zeta[i])
@@ -371,59 +364,6 @@ def _start_plan(st: np.ndarray) -> None:
     st[S_CANAL:S_CANAL + 6] = 0.0
 
 
-#: unlimited mode: the body rate is followed 1:1 where its force's direction turns with it by
-#: more than this fraction (``_follow_rate``)
-FOLLOW_FROM = 0.5
-
-
-@compiled
-def _start_follow(f, w, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np.ndarray, prm: np.ndarray) -> None:
-    """At a (re)start: the tilt target's last value and the low-passed body rate, steady on
-    the first input."""
-    t = _tilt_target(f[0], f[1], f[2], prm[P_TILT_GAIN])
-    st[S_TGT], st[S_TGT + 1], st[S_TGT + 2] = t[0], t[1], t[2]
-    for i in range(3):
-        _steady(fb, fa, fz, prm, F_FOLLOW + i, w[i])
-
-
-@compiled
-def _follow_rate(w, d, tgt, st: np.ndarray, dt: float) -> tuple[float, float, float]:
-    """unlimited mode: the part of the vehicle's tilting body rate w (low-passed as the
-    tilt target is, so that the two turn together) that the cockpit follows 1:1, because
-    the direction of the specific force turns with it [rad/s, cockpit axes].
-
-    A rotation of the vehicle that turns its specific force with it in body axes (a half
-    roll to inverted, an aileron roll at constant f_W, a pitch through the vertical) tilts
-    the pilot's "down" as much as it rotates them: the cockpit can give both 1:1, with no
-    false force. One that leaves the force where it is in body axes (the roll-in of a
-    coordinated turn, a loop at positive g) cannot be given without tilting gravity into
-    the cockpit, and is left to the onsets. The tilt target t_C moves in cockpit axes as
-    t_C' = -w_t x t_C, so w_t = -(t_prev x t_C) / dt (its rotation since the last tick,
-    perpendicular to t_C). With w_perp = w - (w . d_C) d_C the tilting part of the body rate,
-    x = (w_t . w_perp) / |w_perp|^2 says how far the force's direction turns with the body
-    (1: all the way, f_W fixed; 0: not at all), and the cockpit follows
-        w_f = r w_perp,   r = smoothstep((x - x0) / (1 - x0)),  x0 = FOLLOW_FROM:
-    at most the vehicle's own rate, about its own axis. Below x0 nothing is followed: a
-    roll-in whose force swings out and back in body axes (slip before the turn builds)
-    would leave the cockpit tilted by what was followed, and the tilt law returns that at
-    the canal threshold with gravity in the cockpit meanwhile (measured on JSBSim flights:
-    following from x0 = 0 doubled the lateral false cues)."""
-    c0 = st[S_TGT + 1] * tgt[2] - st[S_TGT + 2] * tgt[1]
-    c1 = st[S_TGT + 2] * tgt[0] - st[S_TGT] * tgt[2]
-    c2 = st[S_TGT] * tgt[1] - st[S_TGT + 1] * tgt[0]
-    st[S_TGT], st[S_TGT + 1], st[S_TGT + 2] = tgt[0], tgt[1], tgt[2]
-    wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
-    p0, p1, p2 = w[0] - wd * d[0], w[1] - wd * d[1], w[2] - wd * d[2]
-    n = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2)
-    if n < 1e-9:
-        return 0.0, 0.0, 0.0
-    # how far the force's direction turns with the body: 1 all the way (f_W fixed), 0 not
-    x = -(c0 * p0 + c1 * p1 + c2 * p2) / (n * n * dt)
-    s = min(max((x - FOLLOW_FROM) / (1.0 - FOLLOW_FROM), 0.0), 1.0)
-    r = s * s * (3.0 - 2.0 * s)
-    return r * p0, r * p1, r * p2
-
-
 @compiled
 def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np.ndarray,
                 prm: np.ndarray) -> None:
@@ -461,7 +401,6 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
                 st[S_QOFF + i] = qo[i]
         _steady_translational(f, q, st, fb, fa, fz, prm, mode)
         _start_plan(st)
-        _start_follow(f, w, st, fb, fa, fz, prm)
         st[S_INIT] = INIT_RUNNING
         st[S_BLEND] = 1.0
         return
@@ -490,7 +429,6 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
     _steady_translational(f, q, st, fb, fa, fz, prm, mode)
     st[S_P:S_OM + 3] = 0.0
     _start_plan(st)
-    _start_follow(f, w, st, fb, fa, fz, prm)
     st[S_INIT] = INIT_RUNNING
     st[S_BLEND] = 1.0
 
@@ -659,17 +597,11 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
             wt0, wt1, wt2 = tp[0] + fbw * (wt0 - tp[0]), tp[1] + fbw * (wt1 - tp[1]), tp[2] + fbw * (wt2 - tp[2])
             at = qrotate(q, (wt0, wt1, wt2))
             dap0, dap1 = at[1], -at[0]
-        # w_B = (w_B . d) d  [about the vertical: followed]  +  w_f  [tilting with the force's
-        # direction: followed, unlimited mode]  +  the rest  [tilting gravity: high-passed]
-        wf0 = wf1 = wf2 = 0.0
-        if mode == UNLIMITED:
-            wl = (_step(fb, fa, fz, st, wb, F_FOLLOW, w[0]), _step(fb, fa, fz, st, wb, F_FOLLOW + 1, w[1]),
-                  _step(fb, fa, fz, st, wb, F_FOLLOW + 2, w[2]))
-            wf0, wf1, wf2 = _follow_rate(wl, d, tgt, st, dt)
+        # w_B = (w_B . d) d  [about the vertical: followed]  +  w_perp  [tilting: high-passed]
         wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
-        wc0 = wd * d[0] + wt0 + wf0 + _step(fb, fa, fz, st, wb, F_RATE, w[0] - wd * d[0] - wf0)
-        wc1 = wd * d[1] + wt1 + wf1 + _step(fb, fa, fz, st, wb, F_RATE + 1, w[1] - wd * d[1] - wf1)
-        wc2 = wd * d[2] + wt2 + wf2 + _step(fb, fa, fz, st, wb, F_RATE + 2, w[2] - wd * d[2] - wf2)
+        wc0 = wd * d[0] + wt0 + _step(fb, fa, fz, st, wb, F_RATE, w[0] - wd * d[0])
+        wc1 = wd * d[1] + wt1 + _step(fb, fa, fz, st, wb, F_RATE + 1, w[1] - wd * d[1])
+        wc2 = wd * d[2] + wt2 + _step(fb, fa, fz, st, wb, F_RATE + 2, w[2] - wd * d[2])
         # q_WC <- q_WC exp(w_c dt): body-frame rotation over the tick
         q_new = qnormalize(qmul(q, qexp((wc0 * dt, wc1 * dt, wc2 * dt))))
     elif mode == CLASSICAL:
