@@ -117,7 +117,6 @@ def bench_mpc(cfg: PlatformConfig, n: int = 20000) -> dict:
 def run_bench(cfg: PlatformConfig, quick: bool = False) -> dict:
     """The in-process figures (the pipeline's come from the service shells). ``quick``: a
     smoke run (a tenth of the ticks, one minute of replay once): rougher figures."""
-    if quick:
-        return {"tick_us": bench_tick(cfg, 3000), "batch_ticks_per_s": bench_batch(cfg, 1.0, 1),
-                "mpc": bench_mpc(cfg, 3000)}
-    return {"tick_us": bench_tick(cfg), "batch_ticks_per_s": bench_batch(cfg), "mpc": bench_mpc(cfg)}
+    n, minutes, repeats = (3000, 1.0, 1) if quick else (20000, 10.0, 3)
+    return {"tick_us": bench_tick(cfg, n), "batch_ticks_per_s": bench_batch(cfg, minutes, repeats),
+            "mpc": bench_mpc(cfg, n)}

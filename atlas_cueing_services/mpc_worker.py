@@ -10,23 +10,11 @@ another is still being solved replaces the one waiting.
 
 from __future__ import annotations
 
-import os
 import threading
 
 from atlas_cueing.mpc import MpcDesign, MpcSolver, PlanRequest, PlanResult
 
-from .stage import background_thread_priority
-
-
-def _real_time(priority: int) -> bool:
-    """SCHED_RR at ``priority`` for the calling thread; False if the process may not."""
-    if not hasattr(os, "sched_setscheduler"):
-        return False
-    try:
-        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(priority))
-    except OSError:
-        return False
-    return True
+from .stage import background_thread_priority, realtime_thread_priority
 
 
 class ThreadSolver:
@@ -70,7 +58,7 @@ class ThreadSolver:
         self._thread.join(timeout=2.0)
 
     def _work(self) -> None:
-        if not (self._realtime > 1 and _real_time(self._realtime - 1)):
+        if not (self._realtime > 1 and realtime_thread_priority(self._realtime - 1)):
             background_thread_priority(self._nice)
         solvers: dict[int, MpcSolver] = {}
         while True:

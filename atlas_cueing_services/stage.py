@@ -480,6 +480,17 @@ def _thread_name(tid: int) -> str:
         return ""
 
 
+def realtime_thread_priority(priority: int) -> bool:
+    """SCHED_RR at ``priority`` for the calling thread; False if the process may not."""
+    if not hasattr(os, "sched_setscheduler"):
+        return False
+    try:
+        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(priority))
+    except OSError:
+        return False
+    return True
+
+
 def background_thread_priority(nice: int) -> None:
     """The calling thread back to normal scheduling at ``nice`` (slow work such as a
     filter design must not run at the control path's real-time priority)."""

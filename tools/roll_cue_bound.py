@@ -40,6 +40,7 @@ from scipy.linalg import expm
 from atlas_cueing import filters as flt
 from atlas_cueing.config import default_config
 from atlas_cueing.frames import G0
+from atlas_cueing.mpc import AxisModel, condense
 from atlas_cueing.perception import perceived, vehicle_signals
 from atlas_cueing.vehicle_io import read_vehicle_csv
 
@@ -141,16 +142,7 @@ def receding(pr: Problem, lam: float, w_pos: float, horizon_s: float, preview_s:
     """Replan every REPLAN_STEPS over horizon_s, the vehicle known preview_s ahead and held
     after; the first REPLAN_STEPS of each plan are applied to the true vehicle motion."""
     nx, N = pr.Ad.shape[0], round(horizon_s / DT)
-    powers = [np.eye(nx)]
-    for _ in range(N):
-        powers.append(pr.Ad @ powers[-1])
-    Sx = np.vstack(powers[1:])
-    Su = np.zeros((N * nx, 2 * N))
-    Sd = np.zeros((N * nx, 2 * N))
-    for k in range(N):
-        for i in range(k + 1):
-            Su[k * nx:(k + 1) * nx, 2 * i:2 * i + 2] = powers[k - i] @ pr.Bu
-            Sd[k * nx:(k + 1) * nx, 2 * i:2 * i + 2] = powers[k - i] @ pr.Ed
+    Sx, Su, Sd = condense(AxisModel(pr.Ad, pr.Bu, pr.Ed), N)
     Q = np.kron(np.eye(N), _stage_cost(pr, lam, w_pos))
     H = Su.T @ Q @ Su + np.diag(np.tile([1e-4, 1e-6], N))
     sel = np.kron(np.eye(N), np.eye(nx)[2:5])
