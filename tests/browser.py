@@ -3,6 +3,8 @@ for the console's tests and ``make docs-screenshots``."""
 
 from __future__ import annotations
 
+import atexit
+import functools
 import os
 import shutil
 import tempfile
@@ -26,14 +28,17 @@ def why_no_browser() -> str | None:
     return None
 
 
+@functools.cache
 def _low_priority_chromium() -> str:
     """A wrapper that starts Chromium as a browser on a desk would be: at a lower priority
     than the stages and unable to raise its own (as root it would give its GPU and
-    compositor threads nice -8, ahead of the control path)."""
+    compositor threads nice -8, ahead of the control path). One per process, removed at exit."""
     assert CHROMIUM is not None
     setpriv = shutil.which("setpriv")
     drop = f'{setpriv} --bounding-set -sys_nice --inh-caps -sys_nice ' if setpriv and os.geteuid() == 0 else ""
-    path = os.path.join(tempfile.mkdtemp(prefix="atlas-chromium-"), "chromium")
+    folder = tempfile.mkdtemp(prefix="atlas-chromium-")
+    atexit.register(shutil.rmtree, folder, ignore_errors=True)
+    path = os.path.join(folder, "chromium")
     with open(path, "w") as fh:
         fh.write(f'#!/bin/sh\nexec {drop}nice -n 10 {CHROMIUM} "$@"\n')
     os.chmod(path, 0o755)

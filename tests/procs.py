@@ -130,13 +130,15 @@ class Mesh:
         return "\n".join(f"--- {p.name}\n{p.read_text()}" for p in self.logs if p.exists())
 
 
-def wait_for(pred, timeout: float, what: str, step: float = 0.1) -> None:
+def wait_for(pred, timeout: float, what: str, step: float = 0.1, detail=None) -> None:
+    """Poll ``pred`` until it holds; past ``timeout`` fail, with ``detail()`` (the stages'
+    logs, say) in the message."""
     t_end = time.monotonic() + timeout
     while time.monotonic() < t_end:
         if pred():
             return
         time.sleep(step)
-    raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+    raise AssertionError(f"timed out after {timeout} s waiting for {what}" + (f"\n{detail()}" if detail else ""))
 
 
 def alive_stages(session: zenoh.Session, platform_id: str) -> set[str]:

@@ -11,12 +11,13 @@ import random
 import signal
 import time
 
+import numpy as np
 import pytest
 
 from atlas_cueing import keys
 from atlas_cueing.messages import F_HELD, F_RIDE_THROUGH
 from tests.procs import Mesh, make_config, wait_for
-from tests.test_pipeline import write_maneuver
+from tests.test_pipeline import DT, write_maneuver
 
 pytestmark = pytest.mark.process
 
@@ -31,10 +32,13 @@ def test_a_20_ms_stall_of_cueing_is_invisible_at_the_drives(tmp_path):
         mesh.serve("kinematics")
         cueing = mesh.serve("cueing")
         _s, col = mesh.watch(cfg, {"kinematics", "cueing"}, timeout=120)
-        mesh.serve("source", "--source-file", str(csv_path), "--duration", "14")
+        # the replay loops; the source runs until the mesh closes (the waits below are on
+        # counts, and a starved machine must not end the flight before they are met)
+        mesh.serve("source", "--source-file", str(csv_path), "--duration", "120")
         k_act = keys.key(pid, keys.ACTUATOR_COMMAND)
         drives = lambda: col.status.get("kinematics", {})  # noqa: E731
-        wait_for(lambda: drives().get("commands_seen", 0) > 3000, 90, "the flight under way")
+        wait_for(lambda: drives().get("commands_seen", 0) > 3000, 90, "the flight under way",
+                 detail=lambda: mesh.log_text()[-6000:])
         # stalls of 20 ms until five of them were no longer than 30 ms (a loaded machine can
         # keep the process stopped longer than asked; those do not count)
         for _ in range(40):
@@ -56,12 +60,22 @@ def test_a_20_ms_stall_of_cueing_is_invisible_at_the_drives(tmp_path):
         mesh.close()
     judged = [(a, b) for a, b in stalls if b - a <= 0.030]
     assert len(judged) >= 5, stalls
+    # the drives' own count of brake events: none, whatever this process received
+    assert counters.get("holds", 0) == 0, (counters, mesh.log_text())
+    by_seq = sorted((m for _t, m in act), key=lambda m: m.header.seq)
+    stamp = np.array([m.header.stamp_ns * 1e-9 for m in by_seq])
+    seq = np.array([m.header.seq for m in by_seq])
     for a, b in judged:
-        # what the drives were sent from the stop to 200 ms after the stall, by the drive
-        # side's own stamps (when this process received them depends on its scheduling: it
-        # runs behind the stages' real-time priority, and a run got 21 of them in the window)
-        window = [m for _t, m in act if a <= m.header.stamp_ns * 1e-9 <= b + 0.2]
-        assert len(window) >= 150, (len(window), b - a)  # commands kept coming, at the control rate
+        # the drive side's stream across the stall, by its own stamps and sequence numbers:
+        # this process runs behind the stages' real-time priority and may miss commands (a
+        # loop run got 18 of the window's 225), so the drives' output is counted by seq, from
+        # the last command seen before the stop to the first seen 200 ms after the stall
+        i0 = int(np.searchsorted(stamp, a)) - 1
+        i1 = int(np.searchsorted(stamp, b + 0.2))
+        assert 0 <= i0 and i1 < len(seq), (a, b, "no command seen around the stall")
+        span_s = stamp[i1] - stamp[i0]
+        assert seq[i1] - seq[i0] >= 0.9 * span_s / DT, (seq[i1] - seq[i0], span_s)  # kept coming, at the rate
+        window = by_seq[i0:i1 + 1]
         assert not any(m.flags & F_HELD for m in window), (b - a, mesh.log_text())
     assert counters["ride_throughs"] >= 1
 
@@ -76,8 +90,9 @@ def test_a_fused_control_process_is_both_stages_to_everyone_else(tmp_path):
     try:
         control = mesh.serve("control")
         _s, col = mesh.watch(cfg, {"kinematics", "cueing"}, timeout=120)
-        mesh.serve("source", "--source-file", str(csv_path), "--duration", "8")
-        wait_for(lambda: col.status.get("kinematics", {}).get("commands_seen", 0) > 2000, 90, "the flight")
+        mesh.serve("source", "--source-file", str(csv_path), "--duration", "120")
+        wait_for(lambda: col.status.get("kinematics", {}).get("commands_seen", 0) > 2000, 90, "the flight",
+                 detail=lambda: f"status: {col.status}\n{mesh.log_text()[-6000:]}")
         status = dict(col.status)
         motion = col.get(keys.key(pid, keys.MOTION_COMMAND))
         act = col.get(keys.key(pid, keys.ACTUATOR_COMMAND))
