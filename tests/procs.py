@@ -43,6 +43,8 @@ class Collector:
         self.lock = threading.Lock()
         self.msgs: dict[str, list] = defaultdict(list)
         self.status: dict[str, dict] = {}
+        #: per stage, every status received: (receipt time [s, monotonic], status)
+        self.status_log: dict[str, list[tuple[float, dict]]] = defaultdict(list)
         self.bad = 0
 
     def on(self, sample: zenoh.Sample) -> None:
@@ -52,6 +54,7 @@ class Collector:
             with self.lock:
                 st = json.loads(payload)
                 self.status[st["stage"]] = st
+                self.status_log[st["stage"]].append((time.monotonic(), st))
             return
         try:
             m = decode_any(payload)
@@ -65,6 +68,18 @@ class Collector:
     def get(self, key_expr: str) -> list:
         with self.lock:
             return [m for _, m in self.msgs[key_expr]]
+
+    def published(self, stage: str) -> list[tuple[float, dict]]:
+        """``stage``'s statuses with when each was published, on this machine's monotonic
+        clock [s]: its start (the least receipt time minus uptime over all statuses, at most
+        the fastest delivery late) plus the status's uptime. A status received late (this
+        process starved) is still placed when it was made."""
+        with self.lock:
+            log = list(self.status_log[stage])
+        if not log:
+            return []
+        start = min(rx - st["uptime_s"] for rx, st in log)
+        return [(start + st["uptime_s"], st) for _rx, st in log]
 
 
 class Mesh:

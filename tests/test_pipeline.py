@@ -49,6 +49,12 @@ def recording_of(states: list[VehicleState]) -> VehicleRecording:
                             w_B=np.array([s.w_B for s in states]), q_NB=np.array([s.q_NB for s in states]))
 
 
+def stale_ticks(cmds: list[MotionCommand]) -> int:
+    """Ticks from the first stale-source command seen to the last, by their seq."""
+    stale = [c.header.seq for c in cmds if c.flags & F_STALE_SOURCE]
+    return stale[-1] - stale[0] if stale else 0
+
+
 def motion_rows(cmds: list[MotionCommand]) -> np.ndarray:
     return np.array([c.to_row() for c in cmds])
 
@@ -67,8 +73,8 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
         wait_for(lambda: any(c.flags & F_STALE_SOURCE for c in col.get(k_motion)), 60, "the source to go stale")
         # washing out: 12 s of stale commands bring any point of the turn within 0.1 m of home
         # (3rd-order washout, slowest pole 0.2 rad/s); counted in commands, not wall time
-        wait_for(lambda: sum(1 for c in col.get(k_motion) if c.flags & F_STALE_SOURCE) > 12000, 90,
-                 "the wash-out")
+        # (by the stage's own sequence numbers: this process may miss commands)
+        wait_for(lambda: stale_ticks(col.get(k_motion)) > 12000, 90, "the wash-out")
         states = col.get(keys.key(pid, keys.VEHICLE_STATE))
         motion = col.get(k_motion)
         act = [a for a in col.get(keys.key(pid, keys.ACTUATOR_COMMAND)) if not a.flags & F_HELD]
@@ -139,13 +145,13 @@ def test_end_to_end_at_the_control_rate_equals_the_in_process_engine(tmp_path, p
         worst = np.max(off, axis=0)
         assert worst[0] < 0.1 and worst[1] < 1e-3, worst  # rad/s of a wheel, m of gantry
     # a stale source washes the platform home smoothly, within the limits
-    stale = [c for c in motion if c.flags & F_STALE_SOURCE]
-    assert len(stale) > 2000
-    end = stale[-1]
+    assert stale_ticks(motion) > 12000
+    end = [c for c in motion if c.flags & F_STALE_SOURCE][-1]
     assert np.abs(end.p).max() < 0.1 and np.abs(end.v).max() < 0.1
     a = np.array([c.a for c in motion])
     lim = cfg.gantry.limits
-    assert np.all(np.abs(np.diff(a, axis=0)) <= np.array(lim.jerk_m_s3) * DT * (1 + 1e-9))
+    # per tick, across a command this subscriber missed (seq steps by more than one there)
+    assert np.all(np.abs(np.diff(a, axis=0)) / np.diff(seq)[:, None] <= np.array(lim.jerk_m_s3) * DT * (1 + 1e-9))
 
 
 def test_garbage_on_every_subscribed_key_is_counted_and_dropped(tmp_path, pid):
