@@ -12,6 +12,7 @@ nothing changes anywhere.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from pydantic import ValidationError
@@ -67,11 +68,18 @@ def _refuse(problems: list[tuple[str, str]]) -> None:
         raise ChangeRefusedError(422, [{"field": f, "reason": r} for f, r in problems])
 
 
-def validated(data: Any, envelope: MachineEnvelope | None = None) -> PlatformConfig:
+#: What finds a valid config's problems for driving: (field, reason) pairs.
+DrivableCheck = Callable[[PlatformConfig], list[tuple[str, str]]]
+
+
+def validated(data: Any, envelope: MachineEnvelope | None = None,
+              drivable: DrivableCheck = drivable_problems) -> PlatformConfig:
     """A whole config from decoded JSON/YAML, valid, inside ``envelope`` and fit to drive,
     or 422 naming every field and reason. ``envelope`` None: this process's envelope
     (:func:`atlas_cueing.envelope.process_envelope`, the embedded default unless a stage
-    was started with another)."""
+    was started with another). ``drivable``: :func:`drivable_problems`, or the same check
+    run elsewhere (a stage on the control path has its filter design done in a helper
+    process, off its GIL)."""
     if not isinstance(data, dict):
         why = f"expected an object, got {type(data).__name__}"
         raise ChangeRefusedError(422, [{"field": "(top level)", "reason": why}])
@@ -83,12 +91,13 @@ def validated(data: Any, envelope: MachineEnvelope | None = None) -> PlatformCon
                                        for e in err.errors()]) from None
     env = process_envelope() if envelope is None else envelope
     _refuse(envelope_problems(cfg, env) + confinement_problems(cfg, env))
-    _refuse(drivable_problems(cfg))
+    _refuse(drivable(cfg))
     return cfg
 
 
 def with_section(cfg: PlatformConfig, section: str, value: Any, patch: bool = False,
-                 envelope: MachineEnvelope | None = None) -> PlatformConfig:
+                 envelope: MachineEnvelope | None = None,
+                 drivable: DrivableCheck = drivable_problems) -> PlatformConfig:
     """``cfg`` with one section replaced (``patch``: merged, RFC 7396), validated whole.
 
     Raises :class:`ChangeRefusedError`: 404 for an unknown section, 422 (field and reason)
@@ -97,11 +106,12 @@ def with_section(cfg: PlatformConfig, section: str, value: Any, patch: bool = Fa
     """
     if patch and section in SECTIONS and isinstance(value, dict):
         value = merge_patch(cfg.model_dump(mode="json").get(section) or {}, value)
-    return with_sections(cfg, {section: value}, envelope)
+    return with_sections(cfg, {section: value}, envelope, drivable)
 
 
 def with_sections(cfg: PlatformConfig, values: dict[str, Any],
-                  envelope: MachineEnvelope | None = None) -> PlatformConfig:
+                  envelope: MachineEnvelope | None = None,
+                 drivable: DrivableCheck = drivable_problems) -> PlatformConfig:
     """``cfg`` with every section of ``values`` replaced at once, validated whole once (a
     revision that changes several sections is one change: no half-applied mixture of old
     and new is ever checked or driven). Raises :class:`ChangeRefusedError` as
@@ -114,4 +124,4 @@ def with_sections(cfg: PlatformConfig, values: dict[str, Any],
             raise ChangeRefusedError(422, [{"field": section,
                                             "reason": f"expected an object, got {type(value).__name__}"}])
         data[section] = value
-    return validated(data, envelope)
+    return validated(data, envelope, drivable)

@@ -3,9 +3,11 @@
 It owns the zenoh session and the timing: vehicle states arrive on a thread of their own
 (the newest first when behind) and go to the controller (a tick runs right there when the
 controller says one may, saving a thread hand-off of latency); a loop sleeps to the
-controller's deadline and runs the tick that no input brought early. A config change is designed in a worker thread
-(``prepare``, 150-450 ms of filter design) and swapped in under the lock between two
-ticks (``apply``, microseconds): a live retune never stalls the control path.
+controller's deadline and runs the tick that no input brought early. A config change is
+designed in the stage's design process (``design_worker``: ``prepare``, 150-450 ms of
+filter design, asked for by a worker thread that waits without the GIL) and swapped in
+under the lock between two ticks (``apply``, microseconds): a live retune never stalls
+the control path.
 """
 
 from __future__ import annotations
@@ -26,8 +28,10 @@ from atlas_cueing.engine import CueingEngine
 from atlas_cueing.messages import MotionCommand
 from atlas_cueing.runtime import CueingController
 
+from .design_worker import designer
 from .mpc_worker import ThreadSolver
-from .stage import Stage, background_thread_priority, sleep_until
+from .priority import background_thread_priority
+from .stage import Stage, sleep_until
 from .zsession import binary_publisher
 
 STATE_QUERY_TIMEOUT_S = 0.5
@@ -114,7 +118,7 @@ class CueingStage(Stage):
                 continue
             background_thread_priority(cfg.stages.nice)  # a design is not control-path work
             try:
-                prepared = CueingController.prepare(cfg)
+                prepared = designer(cfg.stages.nice).prepare(cfg)  # in the design process
             except ValueError as err:
                 self.error("config_refused", f"design failed: {err}")
                 continue
@@ -140,8 +144,8 @@ class CueingStage(Stage):
         return st
 
     def run(self) -> None:
-        # the retune worker's filter design holds the GIL in slices: keep them short, so a
-        # tick waits at most about a millisecond for it
+        # the other threads (status, the mpc worker's Python around a solve) hold the GIL in
+        # slices: keep them short, so a tick waits at most about a millisecond for one
         sys.setswitchinterval(0.0005)
         drives = self.query_drives()
         with self.lock:

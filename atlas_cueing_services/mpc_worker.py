@@ -14,7 +14,7 @@ import threading
 
 from atlas_cueing.mpc import MpcDesign, MpcSolver, PlanRequest, PlanResult
 
-from .stage import background_thread_priority, realtime_thread_priority
+from .priority import background_thread_priority, realtime_thread_priority
 
 
 class ThreadSolver:

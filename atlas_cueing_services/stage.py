@@ -9,9 +9,10 @@ import json
 import logging
 import os
 import signal
+import sys
 import threading
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import zenoh
@@ -20,6 +21,9 @@ from atlas_cueing import keys
 from atlas_cueing.config import PlatformConfig
 
 from .zsession import open_session
+
+if TYPE_CHECKING:
+    from atlas_cueing.config_change import DrivableCheck
 
 
 class LatencyWindow:
@@ -195,8 +199,9 @@ class Stage:
             if revision < self.config_revision or (whole and revision in (self.config_revision,
                                                                           self.refused_revision)):
                 return
+            drivable = self._drivable_check(at_start)
             try:
-                full = with_sections(self.cfg, changes)
+                full = with_sections(self.cfg, changes, drivable=drivable)
             except ChangeRefusedError as err:
                 self.refused_revision = revision
                 self.error("config_refused", f"revision {revision}: {err.detail}")
@@ -211,7 +216,7 @@ class Stage:
                 cfg = full
                 if later and live:  # the live part alone, beside the sections kept until a restart
                     try:
-                        cfg = with_sections(self.cfg, {s: changes[s] for s in live})
+                        cfg = with_sections(self.cfg, {s: changes[s] for s in live}, drivable=drivable)
                     except ChangeRefusedError as err:
                         self.log.warning("revision %d: %s valid only with %s: all apply when this stage "
                                          "restarts (%s)", revision, ", ".join(live), ", ".join(later), err.detail)
@@ -228,6 +233,19 @@ class Stage:
                 self.pending_restart += [s for s in later if s not in self.pending_restart]
             self.config_revision = revision
             self.refused_revision = -1
+
+    def _drivable_check(self, at_start: bool) -> DrivableCheck:
+        """How a change's fitness to drive is checked: a control stage that runs has the
+        filter design done in its design process (``design_worker``: 150-450 ms of CPU that,
+        in a thread of its own, would hold the GIL the control thread needs); a stage that
+        starts, or one off the control path, designs in the calling thread."""
+        from atlas_cueing.config_change import drivable_problems
+
+        if self.realtime and not at_start:
+            from .design_worker import designer
+
+            return designer(self.cfg.stages.nice).problems
+        return drivable_problems
 
     def on_config(self, cfg: PlatformConfig) -> None:
         """Apply a validated new config live (subclasses; the default has nothing to do)."""
@@ -311,7 +329,7 @@ class Stage:
                   "last_errors": list(self.errors), "config_revision": self.config_revision,
                   "refused_revision": self.refused_revision if self.refused_revision >= 0 else None,
                   "estop": self.estop, "pending_restart": sorted(set(self.pending_restart)),
-                  "uptime_s": now - self.started, **self.extra_status()}
+                  "uptime_s": now - self.started, "design_process": _design_status(), **self.extra_status()}
         try:
             self.status_pub.put(json.dumps(status))
         except zenoh.ZError as err:  # pragma: no cover - only at shutdown
@@ -323,6 +341,9 @@ class Stage:
         raise NotImplementedError
 
     def close(self) -> None:
+        d = _design_process()
+        if d is not None:
+            d.close()  # first: a config thread waiting on a design returns at once
         try:
             if self.token is not None:
                 self.token.undeclare()
@@ -361,6 +382,18 @@ class Stage:
             self.close()
             self.log.info("stopped")
         return 0
+
+
+def _design_process():
+    """This process's design process (``design_worker``), once a live change needed it (the
+    module is not imported before: the stages off the control path never load it)."""
+    mod = sys.modules.get("atlas_cueing_services.design_worker")
+    return mod.current() if mod is not None else None
+
+
+def _design_status() -> dict[str, int] | None:
+    d = _design_process()
+    return d.status() if d is not None else None
 
 
 def stop_on_signals(stop_event: threading.Event, log: logging.Logger) -> None:
@@ -478,31 +511,6 @@ def _thread_name(tid: int) -> str:
             return f.read().strip()
     except OSError:
         return ""
-
-
-def realtime_thread_priority(priority: int) -> bool:
-    """SCHED_RR at ``priority`` for the calling thread; False if the process may not."""
-    if not hasattr(os, "sched_setscheduler"):
-        return False
-    try:
-        os.sched_setscheduler(0, os.SCHED_RR, os.sched_param(priority))
-    except OSError:
-        return False
-    return True
-
-
-def background_thread_priority(nice: int) -> None:
-    """The calling thread back to normal scheduling at ``nice`` (slow work such as a
-    filter design must not run at the control path's real-time priority)."""
-    if hasattr(os, "sched_setscheduler"):
-        try:
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        except OSError:
-            pass
-    try:
-        os.setpriority(os.PRIO_PROCESS, 0, nice)  # Linux: this thread
-    except OSError:
-        pass
 
 
 def sleep_until(deadline: float, stop: threading.Event) -> None:

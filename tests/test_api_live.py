@@ -147,8 +147,14 @@ def test_six_live_patches_in_a_flight_give_no_hold_and_no_jerk_beyond_the_limits
         wait_for(lambda: flying() > n + 3000, 60, "3 s more of flight")
         veh.stop.set()
         act = col.get(k_act)
+        design = {st: col.status[st]["design_process"] for st in ("cueing", "kinematics")}
     finally:
         mesh.close()
+    # every design of the six was made in the stages' design processes, none in a thread of
+    # theirs (each stage checks each change; the cueing stage prepares the newest of those
+    # that came while it prepared, at least the last)
+    assert design["cueing"]["answered"] >= 7 and design["kinematics"]["answered"] >= 6, design
+    assert design["cueing"]["in_process"] == 0 and design["kinematics"]["in_process"] == 0, design
     first = next(i for i, a in enumerate(act) if not a.flags & F_HELD)
     assert not [i for i, a in enumerate(act[first:]) if a.flags & F_HELD]
     acc = np.array([a.axis_acc for a in act[first:]])
