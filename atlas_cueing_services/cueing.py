@@ -114,7 +114,7 @@ class CueingStage(Stage):
                     cfg = self.retune_q.get_nowait()
                 except queue.Empty:
                     break
-            if cfg is None:
+            if cfg is None or self.stop_event.is_set():
                 continue
             background_thread_priority(cfg.stages.nice)  # a design is not control-path work
             try:

@@ -65,13 +65,18 @@ class DesignTimeoutError(ValueError):
     """The design did not finish in time: the change is refused."""
 
 
+class DesignRefusedError(ValueError):
+    """The design refuses the config (a ``ValueError`` of the design itself)."""
+
+
 class Designer:
     """``problems(cfg)`` and ``prepare(cfg)``, each answered by the child process."""
 
     def __init__(self, nice: int = 0, timeout_s: float = 30.0) -> None:
         self.nice = nice
         self.timeout_s = timeout_s
-        self._lock = threading.Lock()
+        self._lock = threading.Lock()  # one request at a time
+        self._state = threading.Lock()  # _closed and the start of a child, against close()
         self._proc: subprocess.Popen[bytes] | None = None
         self._answers: IO[bytes] | None = None  # the child's answer pipe
         self._closed = False
@@ -100,6 +105,8 @@ class Designer:
 
         try:
             res = self._ask("prepare", cfg)  # None: made here already counted
+        except DesignRefusedError:
+            raise  # the design's own refusal: made here it would say the same
         except ValueError as err:  # not in time, or failed there: the change is taken, make it here
             if self._closed:
                 raise
@@ -118,10 +125,12 @@ class Designer:
         return {"started": self.started, "answered": self.answered, "in_process": self.in_process}
 
     def close(self) -> None:
-        """End the child now; a request in progress is refused (the stage stops)."""
-        self._closed = True
-        if (p := self._proc) is not None and p.poll() is None:
-            p.kill()  # a request waiting on it sees the end of its answers at once
+        """End the child now; a request in progress is refused (the stage stops), and no
+        child is started after this."""
+        with self._state:
+            self._closed = True
+            if (p := self._proc) is not None and p.poll() is None:
+                p.kill()  # a request waiting on it sees the end of its answers at once
         if self._lock.acquire(timeout=2.0):
             try:
                 self._end_child()
@@ -161,7 +170,7 @@ class Designer:
                 if kind == "ok":
                     return value
                 if kind == "refused":
-                    raise ValueError(str(value))
+                    raise DesignRefusedError(str(value))
                 raise ValueError(f"design failed in the design process: {value}")
             self.in_process += 1
             return None
@@ -170,16 +179,17 @@ class Designer:
         if self._proc is not None and self._proc.poll() is None:
             return self._proc
         self._end_child()
-        # this stage's own code: -P keeps the working directory off the child's path, and
-        # the folder this package was imported from goes first (a console script and
-        # ``python -m`` could otherwise find two different checkouts)
-        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join([root, *filter(None, [os.environ.get("PYTHONPATH")])])}
         r, w = os.pipe()
         try:
-            # stdout and stderr are the stage's (its log); the package sets BLAS up for small matrices
-            self._proc = subprocess.Popen([sys.executable, "-P", "-m", __name__, str(self.nice), str(w)],
-                                          stdin=subprocess.PIPE, bufsize=0, close_fds=True, pass_fds=(w,), env=env)
+            with self._state:
+                if self._closed:
+                    raise ValueError("the stage is stopping: its design process is closed")
+                # stdout and stderr are the stage's (its log); a group of its own: a Ctrl-C
+                # is the stage's to handle (it ends the child); the package sets BLAS up
+                self._proc = subprocess.Popen([sys.executable, "-P", "-m", __name__, str(self.nice), str(w)],
+                                              stdin=subprocess.PIPE, bufsize=0, close_fds=True, pass_fds=(w,),
+                                              env=_child_env(), process_group=0)
+                _normal_scheduling(self._proc.pid)
         except BaseException:
             os.close(r)
             raise
@@ -206,6 +216,30 @@ class Designer:
             a.close()
 
 
+def _child_env() -> dict[str, str]:
+    """The child runs this stage's own code: ``-P`` keeps the working directory off its
+    path, and the folder this package was imported from goes first where it is a checkout
+    (a console script and ``python -m`` could otherwise find two different ones; an
+    installed package is found where the interpreter finds it anyway)."""
+    import site
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    sites = {os.path.abspath(p) for p in [*site.getsitepackages(), site.getusersitepackages()]}
+    if root in sites:
+        return dict(os.environ)
+    return {**os.environ, "PYTHONPATH": os.pathsep.join([root, *filter(None, [os.environ.get("PYTHONPATH")])])}
+
+
+def _normal_scheduling(pid: int) -> None:
+    """The child at normal scheduling from its first instruction, whatever thread of the
+    stage started it (the child resets itself too, after its imports)."""
+    if hasattr(os, "sched_setscheduler"):
+        try:
+            os.sched_setscheduler(pid, os.SCHED_OTHER, os.sched_param(0))
+        except OSError:
+            pass
+
+
 _designer: Designer | None = None
 _designer_lock = threading.Lock()
 
@@ -221,11 +255,17 @@ def designer(nice: int = 0) -> Designer:
     global _designer
     with _designer_lock:
         if _designer is None or _designer._closed:
-            import atexit
+            if _designer is None:
+                import atexit
 
+                atexit.register(_close_at_exit)
             _designer = Designer(nice)
-            atexit.register(_designer.close)
         return _designer
+
+
+def _close_at_exit() -> None:
+    if _designer is not None:
+        _designer.close()
 
 
 # -- frames ------------------------------------------------------------------------------------

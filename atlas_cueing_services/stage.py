@@ -241,6 +241,8 @@ class Stage:
         starts, or one off the control path, designs in the calling thread."""
         from atlas_cueing.config_change import drivable_problems
 
+        if self.stop_event.is_set():
+            return _stopping
         if self.realtime and not at_start:
             from .design_worker import designer
 
@@ -384,6 +386,11 @@ class Stage:
         return 0
 
 
+def _stopping(_cfg: PlatformConfig) -> list[tuple[str, str]]:
+    """The check of a stage that stops: it takes no change (nor starts a design for one)."""
+    return [("(stage)", "the stage is stopping")]
+
+
 def _design_process():
     """This process's design process (``design_worker``), once a live change needed it (the
     module is not imported before: the stages off the control path never load it)."""
@@ -435,8 +442,10 @@ def raise_priority(nice: int, log: logging.Logger, realtime: int = 0, control_th
     starves the thread holding the GIL, and the control path waits behind it (measured:
     braking drives during live retunes).
 
-    A process started from such a thread inherits SCHED_RR: the control stages start none
-    (the bench starts its CPU hogs at normal priority explicitly). ``cpus``: the CPUs the
+    A process started from such a thread inherits SCHED_RR: the control stages start only
+    their design process (``design_worker``), from threads at normal scheduling, and set it
+    to normal scheduling besides (the bench starts its CPU hogs at normal priority
+    explicitly). ``cpus``: the CPUs the
     control path's threads (the same ones) are pinned to (``stages.cpu_affinity``).
 
     The stages sleep between ticks, so this only decides who runs first when a message
