@@ -20,6 +20,9 @@ import pytest
 
 from tests.test_api import TOKEN, Api
 
+# the schemathesis CLI runs in a process of its own (~10 s): with the process tests
+pytestmark = pytest.mark.process
+
 ST_CONFIG = Path(__file__).with_name("schemathesis.toml")
 
 
