@@ -192,7 +192,7 @@ class Stage:
         the stage runs is no longer pending). A refused revision leaves everything as it
         was and is reported (``refused_revision``); the next revision's whole config
         brings the stage to it, the refused change included."""
-        from atlas_cueing.config import LIVE_SECTIONS
+        from atlas_cueing.config import LIVE_SECTIONS, SECTIONS
         from atlas_cueing.config_change import ChangeRefusedError, with_sections
 
         with self.cfg_lock:
@@ -200,13 +200,20 @@ class Stage:
                                                                           self.refused_revision)):
                 return
             drivable = self._drivable_check(at_start)
+            running = self.cfg.model_dump(mode="json")
             try:
-                full = with_sections(self.cfg, changes, drivable=drivable)
+                if all(s in SECTIONS and running[s] == v for s, v in changes.items()):
+                    # what this stage runs already (checked when it was taken): the revision
+                    # changes nothing here, and no filter design is needed to say so (a stage
+                    # that started before the api takes the api's first revision at once)
+                    full = self.cfg
+                else:
+                    full = with_sections(self.cfg, changes, drivable=drivable)
             except ChangeRefusedError as err:
                 self.refused_revision = revision
                 self.error("config_refused", f"revision {revision}: {err.detail}")
                 return
-            old, new = self.cfg.model_dump(mode="json"), full.model_dump(mode="json")
+            old, new = running, full.model_dump(mode="json")
             changed = [s for s in new if s in changes and old[s] != new[s]]
             later = [s for s in changed if s not in LIVE_SECTIONS]
             live = [s for s in changed if s in LIVE_SECTIONS]

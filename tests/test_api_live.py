@@ -170,7 +170,10 @@ def test_a_singular_geometry_changes_nothing_anywhere(tmp_path, pid):
     cfg, cfg_path, mesh, url = start_live(tmp_path, pid)
     try:
         _s, col = mesh.watch(cfg, {"api", "kinematics", "cueing"})
-        wait_for(lambda: "cueing" in col.status and "kinematics" in col.status, 10, "status")
+        # both stages on the api's first revision (a stage that started before the api takes
+        # it within a second or so), so that what follows can only be the refused change's
+        wait_for(lambda: all(col.status.get(st, {}).get("config_revision") == 1 for st in ("cueing", "kinematics")),
+                 30, "both stages on revision 1")
         before = cfg_path.read_bytes()
         body = {"ring": {"beta_deg": [0, 120, 120], "r1x": 0.7, "r1z": -0.7, "rz": 0.1}}
         r = httpx.put(url + "/api/v1/config/geometry", json=body, headers=AUTH)
