@@ -9,7 +9,7 @@ import json
 
 import pytest
 
-from atlas_cueing.config import PlatformConfig, default_config
+from atlas_cueing.config import SECTIONS, PlatformConfig, default_config
 from atlas_cueing.config_change import ChangeRefusedError, with_section, with_sections
 from atlas_cueing_services.api import revision_messages
 from atlas_cueing_services.stage import Stage
@@ -142,3 +142,24 @@ def test_a_message_of_one_section_without_the_set_is_still_taken():
     assert st.cfg.drives.max_wheel_speed_rad_s == 70.0 and len(st.applied) == 1
     with pytest.raises(ValueError, match="config"):
         st._take_section({"revision": 3, "config": [], "section": "drives", "value": value}, at_start=False)
+
+
+def test_a_revision_that_changes_nothing_here_is_taken_without_a_design_and_a_change_is_checked():
+    base = default_config()
+    st = Recorder(base)
+    asked: list[PlatformConfig] = []
+
+    def refusing(cfg: PlatformConfig) -> list[tuple[str, str]]:  # the design check, refusing all
+        asked.append(cfg)
+        return [("cueing", "filter design failed: refused by the test")]
+
+    st._drivable_check = lambda at_start: refusing  # type: ignore[method-assign]
+    # the api's first revision to a stage that runs the same config (every section, as the
+    # stage's query of the current config gets it): taken, nothing designed
+    data = base.model_dump(mode="json")
+    st._take_changes({s: data[s] for s in SECTIONS}, 1, at_start=False, whole=False)
+    assert st.config_revision == 1 and st.refused_revision == -1 and asked == [] and st.applied == []
+    # a real change goes through the check, and its refusal leaves everything as it was
+    publish(st, 2, base, changed(base, cueing={"tilt": {**base.model_dump(mode="json")["cueing"]["tilt"],
+                                                         "gain": 0.5}}))
+    assert len(asked) == 1 and st.refused_revision == 2 and st.config_revision == 1 and st.cfg == base
