@@ -111,7 +111,7 @@ def with_section(cfg: PlatformConfig, section: str, value: Any, patch: bool = Fa
 
 def with_sections(cfg: PlatformConfig, values: dict[str, Any],
                   envelope: MachineEnvelope | None = None,
-                 drivable: DrivableCheck = drivable_problems) -> PlatformConfig:
+                  drivable: DrivableCheck = drivable_problems) -> PlatformConfig:
     """``cfg`` with every section of ``values`` replaced at once, validated whole once (a
     revision that changes several sections is one change: no half-applied mixture of old
     and new is ever checked or driven). Raises :class:`ChangeRefusedError` as
