@@ -194,11 +194,53 @@ class MpcConfig(_Model):
     weights: MpcWeights = Field(default_factory=MpcWeights)
 
 
+class ForceFollow(_Model):
+    """Unlimited and mpc modes: the follow of rotations that turn the specific force with
+    them (a half roll to inverted flight, a roll at constant world force).
+
+    Where the vehicle's body rate about the cockpit's horizontal axes is explained by the
+    turn of its specific force in body axes (the force fixed in the world), the sphere
+    turns with the vehicle at its rate: the rotation and "down" are both given 1:1. The
+    explanation is measured by a coherence, 2 <rho . w> / (<rho^2> + <w^2> + floor^2), of
+    averages over ``measure_s`` (rho: the rate at which the force's direction turns in body
+    axes); it opens the follow above ``coherence``. The followed rate is a state of its own,
+    slewed within ``max_rate_rad_s``, ``max_accel_rad_s2`` and ``max_jerk_rad_s3`` (each
+    also held to a fraction of the drives' sphere limits), and cut where it would carry the
+    cockpit's "up" more than ``cut_deg`` away from the force (docs/cueing.md, "Rotations
+    that turn the force with them")."""
+
+    enabled: bool = True
+    #: The followed rate's limits; the design takes at most 0.6, 0.5 and 0.5 of the drives'
+    #: max_sphere_rate, _accel and _jerk (the rest of the command keeps its headroom).
+    max_rate_rad_s: float = Field(default=2.5, gt=0, le=5.0)
+    max_accel_rad_s2: float = Field(default=6.0, gt=0, le=15.0)
+    max_jerk_rad_s3: float = Field(default=150.0, gt=0, le=400.0)
+    #: Coherence above which the follow opens (fully at 1), and the rate below which a
+    #: motion counts as nothing [rad/s] (the measure's floor).
+    coherence: float = Field(default=0.6, ge=0.0, lt=1.0)
+    floor_rad_s: float = Field(default=0.4, gt=0, le=2.0)
+    #: Averaging time of the coherence's products [s]; time for the follow's gain to open
+    #: from 0 to 1 (or close) [s]; time constant of the fast low-pass of the force and rate
+    #: that the measure reads [s].
+    measure_s: float = Field(default=0.5, gt=0, le=5.0)
+    open_s: float = Field(default=0.3, gt=0, le=5.0)
+    lp_s: float = Field(default=0.05, gt=0, le=1.0)
+    #: Angle between the cockpit's "up" and the force's direction beyond which the follow
+    #: takes nothing that would widen it (from half of it, ramped in) [deg].
+    cut_deg: float = Field(default=6.0, gt=0, le=45.0)
+    #: Rate at which the follow closes the angle between "up" and the force (what an onset
+    #: lost before the follow opened) [1/s], at the follow's gain.
+    close_1_s: float = Field(default=3.0, ge=0, le=20.0)
+    #: Natural frequency of the followed rate's tracking of its target [rad/s].
+    track_wn_rad_s: float = Field(default=20.0, gt=0, le=200.0)
+
+
 class CueingConfig(_Model):
     mode: Literal["classical", "unlimited", "attitude", "mpc"] = "unlimited"
     translational: TranslationalWashout = Field(default_factory=TranslationalWashout)
     tilt: TiltCoordination = Field(default_factory=TiltCoordination)
     rotational: RotationalWashout = Field(default_factory=RotationalWashout)
+    follow: ForceFollow = Field(default_factory=ForceFollow)
     #: Discretisation of every washout filter (python-control c2d method); Tustin is
     #: pre-warped at each filter's natural frequency.
     discretisation: Literal["tustin", "zoh", "foh"] = "tustin"

@@ -24,14 +24,17 @@ from .washout import (
     C_OMD,
     C_P,
     C_WHEELS,
+    CLASSICAL,
     INIT_RUNNING,
     N_PLAN,
     N_STATE,
     P_MODE,
     S_BLEND,
+    S_FOL_FADE,
     S_INIT,
     WashoutDesign,
     design,
+    follow_closed,
     preset_pose,
     retune,
     washout_tick,
@@ -134,6 +137,7 @@ class CueingEngine:
         self.dt = self.design.dt
         self.n_out = C_WHEELS + self.G.shape[0]
         self.pending: PreparedConfig | None = None
+        self._fade_ticks = 0  # ticks a change of mode has waited for the follow to close
         self.retunes = 0
         #: how the mpc mode's plans are solved: ``submit(design, request)``, ``take(apply_k)``
         #: (default: at once, ``mpc.SyncSolver``; a live stage passes a worker's)
@@ -218,7 +222,7 @@ class CueingEngine:
     def tick(self, tau: float) -> np.ndarray:
         """Motion command row for control time tau [s] (layout ``washout.COMMAND_FIELDS``
         then wheel speeds); the returned array is reused by the next tick."""
-        if self.pending is not None and not self.blending:
+        if self.pending is not None and not self.blending and self._follow_let_go(self.pending):
             self._swap(self.pending)
         m = self.mpc
         if m is not None:
@@ -284,15 +288,38 @@ class CueingEngine:
         Filters of a changed design blend in over ``cueing.retune_blend_s`` (see
         ``washout.retune``); a config that arrives while one blends waits for it to end
         (the newest wins). A change of mode starts the new mode from the present attitude
-        and gantry state. ``rates.control_hz`` changes only with a restart.
+        and gantry state; into a mode without the follow of force-turning rotations, once
+        the follow has closed (``_follow_let_go``). ``rates.control_hz`` changes only with a
+        restart.
         """
         if p.cfg.rates.control_hz != self.cfg.rates.control_hz:
             raise ValueError("rates.control_hz changes only with a restart")
         self.pending = p
-        if not self.blending:
+        if not self.blending and self._follow_let_go(p):
             self._swap(p)
 
+    #: The longest a change of mode waits for the follow to close [s] (it needs R / (A / 4)
+    #: at most, 1.7 s at the default limits); then it is taken as is.
+    FOLLOW_FADE_MAX_S = 3.0
+
+    def _follow_let_go(self, p: PreparedConfig) -> bool:
+        """A change into a mode without the follow (classical, attitude) is taken once the
+        follow of a force-turning rotation has closed: until then the follow closes, slowly
+        (``washout.FADE_ACCEL_SHARE``), so that the new mode starts from a sphere that no
+        longer turns with the vehicle (taken at once, it stepped the commanded rate)."""
+        new_mode, mode = int(p.design.prm[P_MODE]), int(self.design.prm[P_MODE])
+        if new_mode not in (CLASSICAL, ATTITUDE) or mode in (CLASSICAL, ATTITUDE) or \
+                self.st[S_INIT] != INIT_RUNNING:
+            return True
+        if follow_closed(self.st) or self._fade_ticks * self.dt >= self.FOLLOW_FADE_MAX_S:
+            return True
+        self.st[S_FOL_FADE] = 1.0
+        self._fade_ticks += 1
+        return False
+
     def _swap(self, p: PreparedConfig) -> None:
+        self._fade_ticks = 0
+        self.st[S_FOL_FADE] = 0.0
         self.pending = None
         self.retunes += 1
         new = p.design

@@ -52,6 +52,12 @@ def compiled(fn: F) -> F:
     return njit(cache=True, error_model="numpy")(fn)  # type: ignore[return-value]
 
 
+def compiled_inline(fn: F) -> F:
+    """``compiled``, inlined into its callers at numba's level: for a callee of the tick that
+    runs every tick and returns several values (a call of one costs ~8 % of a tick)."""
+    return njit(cache=True, error_model="numpy", inline="always")(fn)  # type: ignore[return-value]
+
+
 def compiled_nogil(fn: F) -> F:
     """``compiled``, releasing the GIL while it runs: for work on a worker thread beside the
     control thread (the mpc mode's nominal run ahead)."""

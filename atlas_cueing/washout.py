@@ -40,7 +40,7 @@ import numpy as np
 from . import filters as flt
 from .config import PlatformConfig
 from .frames import G0, qexp, qlog, qmul, qnormalize, qrotate, qrotate_inv, rotation_between
-from .jit import compiled
+from .jit import compiled, compiled_inline, flush
 from .layout import Field, Layout
 from .messages import COMMAND_ROW
 from .workspace import limit_axis
@@ -72,6 +72,16 @@ PARAMS = Layout("washout parameters", [
     Field("fb_step", doc="mpc mode: the fallback blend's step per tick, dt / cueing.mpc.fallback_blend_s"),
     Field("gap_phi", 9, doc="mpc mode: the gap's decay over a tick, expm(A dt), A with three poles at "
                             "-1 / cueing.mpc.fallback_decay_s"),
+    # the follow of rotations that turn the force with them (``_follow``, ``cueing.follow``)
+    Field("fol_on", doc="1: the follow may open (cueing.follow.enabled)"),
+    Field("fol_alpha", doc="the fast low-pass's step per tick, 1 - exp(-dt / follow.lp_s)"),
+    Field("fol_m_alpha", doc="the coherence averages' step per tick, 1 - exp(-dt / follow.measure_s)"),
+    Field("fol_k0", doc="coherence at which the follow begins to open"),
+    Field("fol_eps2", unit="(rad/s)^2", doc="the measure's floor, squared"),
+    Field("fol_kstep", doc="the gain's largest step per tick, dt / follow.open_s"),
+    Field("fol_rate", unit="rad/s"), Field("fol_acc", unit="rad/s^2"), Field("fol_jerk", unit="rad/s^3"),
+    Field("fol_wn", unit="rad/s"), Field("fol_cut", unit="rad"), Field("fol_close", unit="1/s"),
+    Field("fol_lead", unit="s", doc="the fast low-pass's delay, by which its direction is carried ahead"),
 ])
 P_DT, P_MODE, P_TILT_GAIN, P_TILT_RATE, P_TILT_K, P_TILT_MAX, P_KP, P_KV = PARAMS.offsets(
     "dt", "mode", "tilt_gain", "tilt_rate", "tilt_k", "tilt_max", "kp", "kv")
@@ -79,6 +89,10 @@ P_POS, P_VEL, P_ACC, P_JERK, P_TGAIN, P_RGAIN = PARAMS.offsets("pos", "vel", "ac
 P_DC, P_COMP_K = PARAMS.offsets("dc", "comp_k")
 P_OTO_A, P_OTO_B, P_CANAL_A, P_CANAL_B, P_FB_STEP = PARAMS.offsets("oto_a", "oto_b", "canal_a", "canal_b", "fb_step")
 P_GAP_PHI = PARAMS.offsets("gap_phi")[0]
+P_FOL_ON, P_FOL_ALPHA, P_FOL_M_ALPHA, P_FOL_K0, P_FOL_EPS2, P_FOL_KSTEP = PARAMS.offsets(
+    "fol_on", "fol_alpha", "fol_m_alpha", "fol_k0", "fol_eps2", "fol_kstep")
+P_FOL_RATE, P_FOL_ACC, P_FOL_JERK, P_FOL_WN, P_FOL_CUT, P_FOL_CLOSE, P_FOL_LEAD = PARAMS.offsets(
+    "fol_rate", "fol_acc", "fol_jerk", "fol_wn", "fol_cut", "fol_close", "fol_lead")
 N_PARAMS = PARAMS.size
 
 #: State vector; ``_initialise`` zeroes ``st[S_P:S_OM + 3]``, so p, v, a, om stay contiguous
@@ -101,6 +115,17 @@ STATE = Layout("washout state", [
     Field("mpc_gap_set", doc="1 once the gap of this fallback is taken"),
     Field("oto", 6, doc="otolith model state of the specific-force error in W, 2 per axis"),
     Field("canal", 6, doc="canal model state of the plan's tilt rates, 3 per horizontal axis"),
+    Field("fol_u", 3, "m/s^2", doc="follow: the fast low-pass of f_B (body axes)"),
+    Field("fol_w", 3, "rad/s", doc="follow: the fast low-pass of w_B"),
+    Field("fol_un", 3, doc="follow: the unit direction of fol_u at the last tick"),
+    Field("fol_rho", 3, "rad/s", doc="follow: the rate at which that direction turns, low-passed like it"),
+    Field("fol_m", 3, doc="follow: the averages <rho . w>, <rho . rho>, <w . w> [(rad/s)^2]"),
+    Field("fol_k", doc="follow: the slewed gain in [0, 1]"),
+    Field("fol_wf", 3, "rad/s", doc="follow: the followed rate (cockpit axes)"),
+    Field("fol_af", 3, "rad/s^2", doc="follow: its rate of change"),
+    Field("fol_tp", 3, "rad/s", doc="follow: the target of the last tick (its rate feeds forward)"),
+    Field("fol_fade", doc="1: closing for a change of mode (no new opening)"),
+    Field("fol_dn", doc="follow: ticks since the measure last ran"),
 ], contiguous={"motion": ("p", "v", "a", "om"), "plan": ("mpc_p", "mpc_v", "mpc_a", "mpc_om")})
 S_Q, S_P, S_V, S_A, S_OM, S_TILT, S_INIT, S_CLAMPS = STATE.offsets(
     "q", "p", "v", "a", "om", "tilt", "init", "clamps")
@@ -109,6 +134,9 @@ S_PSI0, S_QOFF = STATE.offsets("psi0", "qoff")
 S_MPC_P, S_MPC_V, S_MPC_A, S_MPC_OM, S_MPC_K = STATE.offsets("mpc_p", "mpc_v", "mpc_a", "mpc_om", "mpc_k")
 S_MPC_FB, S_MPC_FB_ON, S_OTO, S_CANAL = STATE.offsets("mpc_fb", "mpc_fb_on", "oto", "canal")
 S_MPC_GAP, S_MPC_GAP_SET = STATE.offsets("mpc_gap", "mpc_gap_set")
+S_FOL_U, S_FOL_W, S_FOL_UN, S_FOL_M, S_FOL_K = STATE.offsets("fol_u", "fol_w", "fol_un", "fol_m", "fol_k")
+S_FOL_RHO, S_FOL_DN = STATE.offsets("fol_rho", "fol_dn")
+S_FOL_WF, S_FOL_AF, S_FOL_TP, S_FOL_FADE = STATE.offsets("fol_wf", "fol_af", "fol_tp", "fol_fade")
 INIT_FRESH, INIT_RUNNING, INIT_PRESET = 0.0, 1.0, 2.0
 N_STATE = STATE.size
 
@@ -148,7 +176,8 @@ def design(cfg: PlatformConfig) -> WashoutDesign:
     """Design and discretise every washout filter of ``cfg`` at the control rate (a copy of
     a recent design of the same ``cueing``, ``gantry`` and control rate when there is one)."""
     key = json.dumps([cfg.cueing.model_dump(mode="json"), cfg.gantry.model_dump(mode="json"),
-                      cfg.perception.model_dump(mode="json"), cfg.rates.control_hz], sort_keys=True)
+                      cfg.perception.model_dump(mode="json"), cfg.drives.model_dump(mode="json"), cfg.rates.control_hz],
+                     sort_keys=True)
     with _DESIGNS_LOCK:
         d = _DESIGNS.get(key)
         if d is not None:
@@ -249,8 +278,41 @@ def _design(cfg: PlatformConfig) -> WashoutDesign:
     wg = 1.0 / c.mpc.fallback_decay_s
     Ag = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [-wg ** 3, -3 * wg ** 2, -3 * wg]])
     prm[P_GAP_PHI:P_GAP_PHI + 9] = flt.zoh(Ag, np.zeros(3), dt)[0].ravel()
+    # the follow: its limits inside the drives' (the rest of the command keeps its headroom)
+    fo, dr = c.follow, cfg.drives
+    prm[P_FOL_ON] = 1.0 if fo.enabled else 0.0
+    prm[P_FOL_ALPHA] = -math.expm1(-dt / fo.lp_s)
+    prm[P_FOL_M_ALPHA] = -math.expm1(-dt / fo.measure_s)
+    prm[P_FOL_K0] = fo.coherence
+    prm[P_FOL_EPS2] = fo.floor_rad_s ** 2
+    prm[P_FOL_KSTEP] = dt / fo.open_s
+    prm[P_FOL_RATE] = min(fo.max_rate_rad_s, FOLLOW_DRIVE_SHARE[0] * dr.max_sphere_rate_rad_s)
+    prm[P_FOL_ACC] = min(fo.max_accel_rad_s2, FOLLOW_DRIVE_SHARE[1] * dr.max_sphere_accel_rad_s2)
+    prm[P_FOL_JERK] = min(fo.max_jerk_rad_s3, FOLLOW_DRIVE_SHARE[2] * dr.max_sphere_jerk_rad_s3)
+    prm[P_FOL_WN] = fo.track_wn_rad_s
+    prm[P_FOL_CUT] = math.radians(fo.cut_deg)
+    prm[P_FOL_CLOSE] = fo.close_1_s
+    prm[P_FOL_LEAD] = fo.lp_s
     return WashoutDesign(dt=dt, filters=fs, fb=fb, fa=fa, prm=prm)
 
+
+#: The largest share of the drives' sphere rate, acceleration and jerk the follow takes.
+FOLLOW_DRIVE_SHARE = (0.6, 0.5, 0.5)
+#: The follow closes the angle from "up" to the force fully below CLOSE_FULL, not at all
+#: beyond CLOSE_NONE [rad].
+CLOSE_FULL, CLOSE_NONE = math.radians(45.0), math.radians(90.0)
+#: The share of the follow's acceleration limit it closes at before a change of mode.
+FADE_ACCEL_SHARE = 0.25
+#: Closed and at rest, the follow's measure runs every this many ticks.
+MEASURE_EVERY = 4.0
+#: Below these the follow counts as closed (a change of mode waits for it) [rad/s, rad/s^2].
+FOLLOW_CLOSED_RATE, FOLLOW_CLOSED_ACCEL = 1e-3, 1e-2
+
+
+def follow_closed(st: np.ndarray) -> bool:
+    """The follow gives nothing (its rate and acceleration below ``FOLLOW_CLOSED_*``)."""
+    return bool(np.linalg.norm(st[S_FOL_WF:S_FOL_WF + 3]) < FOLLOW_CLOSED_RATE
+                and np.linalg.norm(st[S_FOL_AF:S_FOL_AF + 3]) < FOLLOW_CLOSED_ACCEL)
 
 UP_C = (0.0, 0.0, -1.0)  # "up" in a level cockpit (z down)
 ROLL_AXIS = (1.0, 0.0, 0.0)  # the cockpit rolls over when the demand is exactly inverted
@@ -315,6 +377,215 @@ def _classical_tilt_target(fl: float, k: float, max_rad: float) -> float:
 
 
 @compiled
+def _norm3(x0: float, x1: float, x2: float) -> float:
+    return math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+
+
+@compiled
+def _follow_start(f, w, d, om0: float, om1: float, om2: float, st: np.ndarray, prm: np.ndarray) -> None:
+    """The follow at a (re)start, on the input (f_B, w_B) with the cockpit's "up" d and the
+    sphere's rate om (cockpit axes) [rad/s]: the fast low-passes on the input, the averages
+    empty, the followed rate the sphere's own about the cockpit's horizontal axes (within
+    the follow's limit), and the gain that makes the target that rate's share of the
+    vehicle's. So a restart or a change of mode mid-roll goes on at the rate the sphere
+    had, and the measure decides from there (a fresh start: om = 0, nothing followed)."""
+    for i in range(3):
+        st[S_FOL_U + i] = f[i]
+        st[S_FOL_W + i] = w[i]
+        st[S_FOL_M + i] = 0.0
+        st[S_FOL_AF + i] = 0.0
+        st[S_FOL_RHO + i] = 0.0
+    n = _norm3(f[0], f[1], f[2])
+    for i in range(3):
+        st[S_FOL_UN + i] = f[i] / n if n > 1e-3 else d[i]
+    od = om0 * d[0] + om1 * d[1] + om2 * d[2]
+    wf0, wf1, wf2 = om0 - od * d[0], om1 - od * d[1], om2 - od * d[2]
+    wfn = _norm3(wf0, wf1, wf2)
+    if wfn > prm[P_FOL_RATE]:
+        k = prm[P_FOL_RATE] / wfn
+        wf0, wf1, wf2, wfn = k * wf0, k * wf1, k * wf2, prm[P_FOL_RATE]
+    st[S_FOL_WF], st[S_FOL_WF + 1], st[S_FOL_WF + 2] = wf0, wf1, wf2
+    st[S_FOL_TP], st[S_FOL_TP + 1], st[S_FOL_TP + 2] = wf0, wf1, wf2
+    st[S_FOL_K] = 0.0
+    st[S_FOL_FADE] = 0.0
+    st[S_FOL_DN] = 0.0
+    # The sphere's rate is taken as a follow in progress (the gain and the averages as if
+    # it had been explained for a while) only where the cockpit's "up" is on the force, as a
+    # follow keeps it; elsewhere (another mode's onset mid-roll) it winds down from there.
+    wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
+    wp0, wp1, wp2 = w[0] - wd * d[0], w[1] - wd * d[1], w[2] - wd * d[2]
+    wpn = _norm3(wp0, wp1, wp2)
+    un = (st[S_FOL_UN], st[S_FOL_UN + 1], st[S_FOL_UN + 2])
+    gap = math.acos(min(max(d[0] * un[0] + d[1] * un[1] + d[2] * un[2], -1.0), 1.0))
+    if wpn > 1e-6 and wfn > 1e-6 and gap < CLOSE_FULL:
+        st[S_FOL_K] = min(wfn / wpn, 1.0)
+        st[S_FOL_M] = wf0 * wp0 + wf1 * wp1 + wf2 * wp2
+        st[S_FOL_M + 1] = wfn * wfn
+        st[S_FOL_M + 2] = wpn * wpn
+        st[S_FOL_RHO], st[S_FOL_RHO + 1], st[S_FOL_RHO + 2] = wf0, wf1, wf2
+
+
+@compiled
+def _at_rest(st: np.ndarray) -> bool:
+    """The followed rate, its rate of change and the last target all exactly 0."""
+    for i in range(3):
+        if st[S_FOL_WF + i] != 0.0 or st[S_FOL_AF + i] != 0.0 or st[S_FOL_TP + i] != 0.0:
+            return False
+    return True
+
+
+@compiled_inline
+def _follow(f, w, d, st: np.ndarray, prm: np.ndarray, dt: float) -> tuple[float, float, float, float]:
+    """The follow of rotations that turn the specific force with them, one tick: the
+    followed rate w_f (cockpit axes, perpendicular to "up" d) [rad/s] and the gain k_s.
+
+    A vehicle whose force is fixed in the world sees its direction u = f_B / |f_B| turn in
+    body axes as u' = -w x u; a cockpit turning at rho keeps its "up" on u when
+    u' = -rho x u. So where rho (measured from the fast low-passed u) equals the vehicle's
+    rate about the horizontal axes w_perp, the sphere can turn with the vehicle at its rate
+    and give both the rotation and "down" 1:1. Where the force turns with the body (a
+    coordinated roll, a loop, an aileron roll at 1 g), rho ~ 0 and nothing is followed.
+
+        coherence  c = 2 <rho . w_perp> / (<rho^2> + <w_perp^2> + floor^2)   (<= 1; 1 only for rho = w_perp)
+        target     k_t = clip((c - c0) / (1 - c0), 0, 1),   k_s slewed to it at 1 / open_s
+        followed   w* = k_s (w_perp - k_close g), less what would carry d further than cut
+                   from u, |w*| <= R  (w_perp the vehicle's, on time; g the rotation from d to
+                   u carried ahead by the low-pass's delay; the closing fades out from 45 to 90 deg)
+        tracked    w_f'' = wn^2 (w* - w_f) + 2 wn (w*' - w_f'),  |w_f''| <= J, |w_f'| <= A
+                   (w*' by difference over the tick: a ramp is tracked without lag)
+
+    The averages are taken before the ratio (the nonlinearity), of the fast low-passed w and
+    u, so a ratio of noise does not ratchet; the measure is symmetric, so neither a force
+    turning without rotation nor a rotation without the force's turn opens it."""
+    a = prm[P_FOL_ALPHA]
+    for i in range(3):
+        st[S_FOL_U + i] = flush(st[S_FOL_U + i] + a * (f[i] - st[S_FOL_U + i]))
+        st[S_FOL_W + i] = flush(st[S_FOL_W + i] + a * (w[i] - st[S_FOL_W + i]))
+    # Closed and at rest, the measure runs every MEASURE_EVERY ticks (its averages span half
+    # a second, its input is low-passed over 50 ms): the rest of the time the tick costs
+    # six products. Open, it runs every tick.
+    st[S_FOL_DN] += 1.0
+    ks = st[S_FOL_K]
+    if ks == 0.0 and st[S_FOL_DN] < MEASURE_EVERY and _at_rest(st):
+        return 0.0, 0.0, 0.0, 0.0
+    dn = st[S_FOL_DN]
+    st[S_FOL_DN] = 0.0
+    an = a if dn == 1.0 else 1.0 - (1.0 - a) ** dn
+    u0, u1, u2 = st[S_FOL_U], st[S_FOL_U + 1], st[S_FOL_U + 2]
+    n = _norm3(u0, u1, u2)
+    p = (st[S_FOL_UN], st[S_FOL_UN + 1], st[S_FOL_UN + 2])
+    r0 = r1 = r2 = 0.0
+    un = p
+    if n > 1e-3:  # in free fall the force has no direction: nothing turns
+        un = (u0 / n, u1 / n, u2 / n)
+        # un = p - dt rho x p over the tick, so rho = -(p x un) / dt (sin of an angle of at
+        # most rate dt ~ 0.03 rad: within 2e-4 of it; a direction that flips through a
+        # zero force gives no rate, not pi / dt)
+        T = dn * dt
+        r0 = -(p[1] * un[2] - p[2] * un[1]) / T
+        r1 = -(p[2] * un[0] - p[0] * un[2]) / T
+        r2 = -(p[0] * un[1] - p[1] * un[0]) / T
+    st[S_FOL_UN], st[S_FOL_UN + 1], st[S_FOL_UN + 2] = un[0], un[1], un[2]
+    # (decaying states are flushed out of the subnormal range: ``jit.flush``)
+    st[S_FOL_RHO] = flush(st[S_FOL_RHO] + an * (r0 - st[S_FOL_RHO]))
+    st[S_FOL_RHO + 1] = flush(st[S_FOL_RHO + 1] + an * (r1 - st[S_FOL_RHO + 1]))
+    st[S_FOL_RHO + 2] = flush(st[S_FOL_RHO + 2] + an * (r2 - st[S_FOL_RHO + 2]))
+    # both about the cockpit's horizontal axes (about d: yaw, followed 1:1 anyway)
+    wl0, wl1, wl2 = st[S_FOL_W], st[S_FOL_W + 1], st[S_FOL_W + 2]
+    wld = wl0 * d[0] + wl1 * d[1] + wl2 * d[2]
+    wl0, wl1, wl2 = wl0 - wld * d[0], wl1 - wld * d[1], wl2 - wld * d[2]
+    rd = r0 * d[0] + r1 * d[1] + r2 * d[2]
+    q0, q1, q2 = r0 - rd * d[0], r1 - rd * d[1], r2 - rd * d[2]
+    ma = prm[P_FOL_M_ALPHA]
+    if dn != 1.0:
+        ma = 1.0 - (1.0 - ma) ** dn
+    st[S_FOL_M] = flush(st[S_FOL_M] + ma * (q0 * wl0 + q1 * wl1 + q2 * wl2 - st[S_FOL_M]))
+    st[S_FOL_M + 1] = flush(st[S_FOL_M + 1] + ma * (q0 * q0 + q1 * q1 + q2 * q2 - st[S_FOL_M + 1]))
+    st[S_FOL_M + 2] = flush(st[S_FOL_M + 2] + ma * (wl0 * wl0 + wl1 * wl1 + wl2 * wl2 - st[S_FOL_M + 2]))
+    coh = 2.0 * st[S_FOL_M] / (st[S_FOL_M + 1] + st[S_FOL_M + 2] + prm[P_FOL_EPS2])
+    k0 = prm[P_FOL_K0]
+    kt = min(max((coh - k0) / (1.0 - k0), 0.0), 1.0)
+    if prm[P_FOL_ON] < 0.5 or st[S_FOL_FADE] > 0.5:
+        kt = 0.0
+    step = prm[P_FOL_KSTEP] * dn
+    ks += min(max(kt - ks, -step), step)
+    st[S_FOL_K] = ks
+    if ks == 0.0 and _at_rest(st):  # closed and at rest: the target is 0 and stays so
+        return 0.0, 0.0, 0.0, 0.0
+    # the target: k_s times the vehicle's rate about the horizontal axes, at most R
+    wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
+    t0, t1, t2 = ks * (w[0] - wd * d[0]), ks * (w[1] - wd * d[1]), ks * (w[2] - wd * d[2])
+    # u carried ahead by the low-pass's delay, u_a = u - lead (rho x u) (rho low-passed like
+    # u), and the rotation g from d to it: a rate w widens that angle where w . g > 0
+    # (d' = -w x d). The follow
+    # closes it (-k_s k_close g: the angle an onset lost before the follow opened), and
+    # takes nothing that would widen it past the cut.
+    L = prm[P_FOL_LEAD]
+    h0, h1, h2 = st[S_FOL_RHO], st[S_FOL_RHO + 1], st[S_FOL_RHO + 2]
+    a0 = un[0] - L * (h1 * un[2] - h2 * un[1])
+    a1 = un[1] - L * (h2 * un[0] - h0 * un[2])
+    a2 = un[2] - L * (h0 * un[1] - h1 * un[0])
+    an = _norm3(a0, a1, a2)
+    if an > 1e-9:
+        g = rotation_between(d, (a0 / an, a1 / an, a2 / an), ROLL_AXIS)
+        gang = _norm3(g[0], g[1], g[2])
+        # it closes what an onset lost (up to CLOSE_FULL), and fades out to CLOSE_NONE: it
+        # does not chase "down" round when the vehicle turns faster than the follow may
+        # (the gap then grows on, and its direction flips at pi)
+        sc = min(max((CLOSE_NONE - gang) / (CLOSE_NONE - CLOSE_FULL), 0.0), 1.0)
+        kc = ks * prm[P_FOL_CLOSE] * sc * sc * (3.0 - 2.0 * sc)
+        t0, t1, t2 = t0 - kc * g[0], t1 - kc * g[1], t2 - kc * g[2]
+        # the cut, ramped in from half of it to all of it: the angle changes at (w - rho) . g
+        # / |g| (u itself moves as u' = -rho x u), so what is cut is the part of the target
+        # that would widen it, less what the force's own turn takes back (rho low-passed
+        # like u): a vehicle that laps a follow at its cap does not stop it. The cut only
+        # takes away: it never turns the cockpit after the force.
+        half = 0.5 * prm[P_FOL_CUT]
+        if gang > half:
+            s = min((gang - half) / half, 1.0)
+            s = s * s * (3.0 - 2.0 * s)
+            back = (h0 * g[0] + h1 * g[1] + h2 * g[2]) / gang
+            c = (t0 * g[0] + t1 * g[1] + t2 * g[2]) / gang - max(back, 0.0)
+            if c > 0.0:
+                t0, t1, t2 = t0 - s * c * g[0] / gang, t1 - s * c * g[1] / gang, t2 - s * c * g[2] / gang
+    tn = _norm3(t0, t1, t2)
+    if tn > prm[P_FOL_RATE]:
+        k = prm[P_FOL_RATE] / tn
+        t0, t1, t2 = k * t0, k * t1, k * t2
+    # the followed rate tracks the target within its acceleration and jerk
+    wn = prm[P_FOL_WN]
+    v0, v1, v2 = (t0 - st[S_FOL_TP]) / dt, (t1 - st[S_FOL_TP + 1]) / dt, (t2 - st[S_FOL_TP + 2]) / dt
+    vn = _norm3(v0, v1, v2)
+    if vn > prm[P_FOL_ACC]:  # the target's rate, fed forward, no faster than the follow may go
+        k = prm[P_FOL_ACC] / vn
+        v0, v1, v2 = k * v0, k * v1, k * v2
+    st[S_FOL_TP], st[S_FOL_TP + 1], st[S_FOL_TP + 2] = flush(t0), flush(t1), flush(t2)
+    j0 = wn * wn * (t0 - st[S_FOL_WF]) + 2.0 * wn * (v0 - st[S_FOL_AF])
+    j1 = wn * wn * (t1 - st[S_FOL_WF + 1]) + 2.0 * wn * (v1 - st[S_FOL_AF + 1])
+    j2 = wn * wn * (t2 - st[S_FOL_WF + 2]) + 2.0 * wn * (v2 - st[S_FOL_AF + 2])
+    jn = _norm3(j0, j1, j2)
+    if jn > prm[P_FOL_JERK]:
+        k = prm[P_FOL_JERK] / jn
+        j0, j1, j2 = k * j0, k * j1, k * j2
+    b0, b1, b2 = st[S_FOL_AF] + j0 * dt, st[S_FOL_AF + 1] + j1 * dt, st[S_FOL_AF + 2] + j2 * dt
+    bn = _norm3(b0, b1, b2)
+    # closing for a change of mode: slower, so that the onset high-pass, fed what the
+    # follow gives up, passes little of it on (a ramp of slope A leaves it A / (a b))
+    amax = prm[P_FOL_ACC] * (FADE_ACCEL_SHARE if st[S_FOL_FADE] > 0.5 else 1.0)
+    if bn > amax:
+        k = amax / bn
+        b0, b1, b2 = k * b0, k * b1, k * b2
+    st[S_FOL_AF], st[S_FOL_AF + 1], st[S_FOL_AF + 2] = flush(b0), flush(b1), flush(b2)
+    st[S_FOL_WF] = flush(st[S_FOL_WF] + b0 * dt)
+    st[S_FOL_WF + 1] = flush(st[S_FOL_WF + 1] + b1 * dt)
+    st[S_FOL_WF + 2] = flush(st[S_FOL_WF + 2] + b2 * dt)
+    # what is used: its part about the horizontal axes of this tick's d
+    w0, w1, w2 = st[S_FOL_WF], st[S_FOL_WF + 1], st[S_FOL_WF + 2]
+    fd = w0 * d[0] + w1 * d[1] + w2 * d[2]
+    return w0 - fd * d[0], w1 - fd * d[1], w2 - fd * d[2], ks
+
+
+@compiled
 def _step(fb: np.ndarray, fa: np.ndarray, fz: np.ndarray, st: np.ndarray, wb: float, i: int, x: float) -> float:
     """Filter slot i steps on input x (kept in st for a retune).
 
@@ -337,12 +608,23 @@ def _steady(fb: np.ndarray, fa: np.ndarray, fz: np.ndarray, prm: np.ndarray, i: 
 
 
 @compiled
+def _compensation(prm: np.ndarray, ks: float) -> tuple[float, float, float]:
+    """The tilt error's extra input gains (c' / K_t - 1) with c' = (1 - k_s) c + k_s K_t:
+    while the follow gives the force's turn (k_s), the tilt law's target t_C lags the force
+    by its low-pass and the follow keeps "up" on the force itself, so there is no tilt error
+    to treat apart: the channel takes a_W = R_WC f_B + g_W at its own gain K_t."""
+    g = 1.0 - ks
+    return g * prm[P_COMP_K], g * prm[P_COMP_K + 1], g * prm[P_COMP_K + 2]
+
+
+@compiled
 def _steady_translational(f, q, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np.ndarray,
                           prm: np.ndarray, mode: int) -> None:
     """The translational filters in steady state on their input at attitude q."""
     if mode == UNLIMITED or mode == MPC:
         tgt = _tilt_target(f[0], f[1], f[2], prm[P_TILT_GAIN])
-        uW = _translational_input(q, f, tgt, prm[P_COMP_K], prm[P_COMP_K + 1], prm[P_COMP_K + 2])
+        k0, k1, k2 = _compensation(prm, st[S_FOL_K])
+        uW = _translational_input(q, f, tgt, k0, k1, k2)
     else:
         uW = _translational_input(q, f, UP_C, 0.0, 0.0, 0.0)
     for i in range(3):
@@ -379,12 +661,16 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
         _steady(fb, fa, fz, prm, F_TILT + i, f[i])
     if preset:
         q = (st[S_Q], st[S_Q + 1], st[S_Q + 2], st[S_Q + 3])
+        d = qrotate_inv(q, UP_C)
+        om = qrotate_inv(q, (st[S_OM], st[S_OM + 1], st[S_OM + 2]))
         if mode == UNLIMITED or mode == MPC:
-            d = qrotate_inv(q, UP_C)
+            # the follow goes on at the sphere's rate, the onset high-pass steady on the rest
+            _follow_start(f, w, d, om[0], om[1], om[2], st, prm)
             wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
             for i in range(3):
-                _steady(fb, fa, fz, prm, F_RATE + i, w[i] - wd * d[i])
+                _steady(fb, fa, fz, prm, F_RATE + i, w[i] - wd * d[i] - st[S_FOL_WF + i])
         elif mode == CLASSICAL:
+            _follow_start(f, w, d, 0.0, 0.0, 0.0, st, prm)
             # roll and pitch carried by the tilt state, the heading by a constant offset the
             # yaw washout returns to (shifting the angle filter's state instead to output the
             # heading would ring for seconds at hundreds of times the signal: see ``retune``)
@@ -396,6 +682,7 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
         else:
             # attitude: follow the vehicle's attitude changes 1:1 from where the cockpit is,
             # q_WC = qoff q_NB with qoff = q_WC q_NB^* now
+            _follow_start(f, w, d, 0.0, 0.0, 0.0, st, prm)
             qo = qnormalize(qmul(q, (qv[0], -qv[1], -qv[2], -qv[3])))
             for i in range(4):
                 st[S_QOFF + i] = qo[i]
@@ -412,6 +699,7 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
         r = rotation_between(UP_C, tgt, ROLL_AXIS)
         q = qexp((-r[0], -r[1], -r[2]))
         d = qrotate_inv(q, UP_C)
+        _follow_start(f, w, d, 0.0, 0.0, 0.0, st, prm)
         wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
         for i in range(3):
             wp = w[i] - wd * d[i]
@@ -424,6 +712,8 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
         q = _q_from_euler(st[S_TILT], st[S_TILT + 1], 0.0)
     else:
         q = (qv[0], qv[1], qv[2], qv[3])
+    if mode != UNLIMITED and mode != MPC:
+        _follow_start(f, w, UP_C, 0.0, 0.0, 0.0, st, prm)
     for i in range(4):
         st[S_Q + i] = q[i]
     _steady_translational(f, q, st, fb, fa, fz, prm, mode)
@@ -587,21 +877,28 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
         rate = min(prm[P_TILT_K] * ang, prm[P_TILT_RATE])
         k_tilt = rate / ang if ang > 1e-12 else 0.0
         wt0, wt1, wt2 = -k_tilt * rv[0], -k_tilt * rv[1], -k_tilt * rv[2]
+        # the follow of a rotation that turns the force with it (``_follow``)
+        wf0, wf1, wf2, ks = _follow(f, w, d, st, prm, dt)
         if mode == MPC:
             # the plan's tilt: omega_W = (-om_y, om_x, 0) (see ``atlas_cueing.mpc``), blended
             # into the filters' tilt law by the fallback's weight
             ft = qrotate(q, (wt0, wt1, wt2))
-            if full_fb:  # the plan takes over from here when the next one comes
-                st[S_MPC_OM], st[S_MPC_OM + 1] = ft[1], -ft[0]
+            if full_fb:  # the plan takes over from here when the next one comes (the rate
+                # applied: the tilt law's, resting while the follow gives the force's turn)
+                st[S_MPC_OM], st[S_MPC_OM + 1] = (1.0 - ks) * ft[1], -(1.0 - ks) * ft[0]
             tp = qrotate_inv(q, (-st[S_MPC_OM + 1], st[S_MPC_OM], 0.0))
             wt0, wt1, wt2 = tp[0] + fbw * (wt0 - tp[0]), tp[1] + fbw * (wt1 - tp[1]), tp[2] + fbw * (wt2 - tp[2])
+        # while the follow keeps "up" on the force, the tilt law (whose target lags it) rests
+        wt0, wt1, wt2 = (1.0 - ks) * wt0, (1.0 - ks) * wt1, (1.0 - ks) * wt2
+        if mode == MPC:
             at = qrotate(q, (wt0, wt1, wt2))
             dap0, dap1 = at[1], -at[0]
-        # w_B = (w_B . d) d  [about the vertical: followed]  +  w_perp  [tilting: high-passed]
+        # w_B = (w_B . d) d  [about the vertical: followed]  +  w_perp  [tilting: the part the
+        # force's turn explains followed (w_f), the rest high-passed]
         wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
-        wc0 = wd * d[0] + wt0 + _step(fb, fa, fz, st, wb, F_RATE, w[0] - wd * d[0])
-        wc1 = wd * d[1] + wt1 + _step(fb, fa, fz, st, wb, F_RATE + 1, w[1] - wd * d[1])
-        wc2 = wd * d[2] + wt2 + _step(fb, fa, fz, st, wb, F_RATE + 2, w[2] - wd * d[2])
+        wc0 = wd * d[0] + wt0 + wf0 + _step(fb, fa, fz, st, wb, F_RATE, w[0] - wd * d[0] - wf0)
+        wc1 = wd * d[1] + wt1 + wf1 + _step(fb, fa, fz, st, wb, F_RATE + 1, w[1] - wd * d[1] - wf1)
+        wc2 = wd * d[2] + wt2 + wf2 + _step(fb, fa, fz, st, wb, F_RATE + 2, w[2] - wd * d[2] - wf2)
         # q_WC <- q_WC exp(w_c dt): body-frame rotation over the tick
         q_new = qnormalize(qmul(q, qexp((wc0 * dt, wc1 * dt, wc2 * dt))))
     elif mode == CLASSICAL:
@@ -632,7 +929,8 @@ def washout_tick(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: n
     # Translational channel: K_t high-pass (q_WC f_B q_WC^* + g_W), the tilt error at gain
     # c in the unlimited (and mpc) mode (``_translational_input``) -> workspace
     if mode == UNLIMITED or mode == MPC:
-        uW = _translational_input(q_new, f, tgt, prm[P_COMP_K], prm[P_COMP_K + 1], prm[P_COMP_K + 2])
+        c0, c1, c2 = _compensation(prm, st[S_FOL_K])
+        uW = _translational_input(q_new, f, tgt, c0, c1, c2)
     else:
         uW = _translational_input(q_new, f, UP_C, 0.0, 0.0, 0.0)
     ps = _plan_step(st, pl) if mode == MPC else 0

@@ -65,6 +65,18 @@ ranges:
   cueing.rotational.gain:                 {min: -2.0,  max: 2.0}
   cueing.rotational.hp_wn_rad_s:          {min: 0.05,  max: 20.0}
   cueing.rotational.hp_zeta:              {min: 0.1,   max: 5.0}
+  # the follow of rotations that turn the force with them (docs/cueing.md)
+  cueing.follow.max_rate_rad_s:           {min: 0.1,   max: 5.0}
+  cueing.follow.max_accel_rad_s2:         {min: 0.1,   max: 15.0}
+  cueing.follow.max_jerk_rad_s3:          {min: 1.0,   max: 400.0}
+  cueing.follow.coherence:                {min: 0.3,   max: 0.95}
+  cueing.follow.floor_rad_s:              {min: 0.02,  max: 2.0}
+  cueing.follow.measure_s:                {min: 0.05,  max: 5.0}
+  cueing.follow.open_s:                   {min: 0.05,  max: 5.0}
+  cueing.follow.lp_s:                     {min: 0.005, max: 0.5}
+  cueing.follow.cut_deg:                  {min: 1.0,   max: 30.0}
+  cueing.follow.close_1_s:                {min: 0.0,   max: 10.0}
+  cueing.follow.track_wn_rad_s:           {min: 2.0,   max: 100.0}
   cueing.retune_blend_s:                  {min: 0.05,  max: 10.0}     # a live retune's blend
   # the mpc mode's planner (docs/cueing.md, "The MPC mode")
   cueing.mpc.step_s:                      {min: 0.01,  max: 0.5}

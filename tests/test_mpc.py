@@ -226,13 +226,17 @@ def test_on_the_manoeuvres_the_plans_keep_their_limits_and_the_gantry_follows_th
     within limit_fraction of the gantry's limits (2 % between its nodes, where it is not
     constrained), the command follows it (the workspace manager seldom has to step in: a
     centimetre at most, in the -1 g of negative_g, where its braking curve, A/2 after a
-    jerk ramp, is more cautious than the plan's), and the last-resort clamp never acts."""
+    jerk ramp, is more cautious than the plan's), and the last-resort clamp never acts.
+
+    negative_g's half roll is followed to inverted flight (the follow of force-turning
+    rotations): past ``max_tilt_deg`` the planner's small-tilt model does not hold, so the
+    plans are followed up to the roll (t < 3 s) and the filters fly the inverted part."""
     lim, c = CFG.gantry.limits, CFG.cueing.mpc.limit_fraction
     bound = c * np.array([*lim.position_m, *lim.velocity_m_s, *lim.acceleration_m_s2]) * 1.02
-    for name, max_dev in (("aileron_roll", 0.002), ("loop", 0.002), ("negative_g", 0.02)):
+    for name, max_dev, planned_s in (("aileron_roll", 0.002, 20.0), ("loop", 0.002, 20.0), ("negative_g", 0.02, 3.0)):
         rec = maneuver(name, duration_s=20.0)
         eng = CueingEngine(CFG)
-        j, dev, peak, following = 0, 0.0, np.zeros(9), 0
+        j, dev, peak, following, after = 0, 0.0, np.zeros(9), 0, 0
         for k in range(int(rec.t[-1] / DT)):
             while j < len(rec) and rec.t[j] <= k * DT + 1e-12:
                 eng.push(rec.t[j], rec.f_B[j], rec.w_B[j], rec.q_NB[j])
@@ -240,10 +244,12 @@ def test_on_the_manoeuvres_the_plans_keep_their_limits_and_the_gantry_follows_th
             plan = eng.st[S_MPC_P:S_MPC_A + 3].copy() if eng.st[S_MPC_FB_ON] < 0.5 else None
             row = eng.tick(k * DT)
             if plan is not None:
-                following += 1
+                following += k * DT < planned_s
+                after += k * DT >= planned_s + 1.0
                 dev = max(dev, float(np.abs(row[C_P:C_P + 3] - plan[:3]).max()))
                 peak = np.maximum(peak, np.abs(plan))
-        assert following > 0.95 * k, name
+        assert following > 0.95 * min(k, planned_s / DT), name
+        assert after == 0, name
         assert (peak <= bound).all(), (name, peak, bound)
         assert dev <= max_dev, (name, dev)
         assert eng.clamp_count == 0
