@@ -35,6 +35,7 @@ from .washout import (
     WashoutDesign,
     design,
     follow_closed,
+    follow_fade_s,
     preset_pose,
     retune,
     washout_tick,
@@ -298,20 +299,19 @@ class CueingEngine:
         if not self.blending and self._follow_let_go(p):
             self._swap(p)
 
-    #: The longest a change of mode waits for the follow to close [s] (it needs R / (A / 4)
-    #: at most, 1.7 s at the default limits); then it is taken as is.
-    FOLLOW_FADE_MAX_S = 3.0
 
     def _follow_let_go(self, p: PreparedConfig) -> bool:
         """A change into a mode without the follow (classical, attitude) is taken once the
         follow of a force-turning rotation has closed: until then the follow closes, slowly
         (``washout.FADE_ACCEL_SHARE``), so that the new mode starts from a sphere that no
-        longer turns with the vehicle (taken at once, it stepped the commanded rate)."""
+        longer turns with the vehicle (taken at once, it stepped the commanded rate). It
+        waits at most ``washout.follow_fade_s`` (what the closing takes at the design's
+        limits, 2.4 s at the defaults)."""
         new_mode, mode = int(p.design.prm[P_MODE]), int(self.design.prm[P_MODE])
         if new_mode not in (CLASSICAL, ATTITUDE) or mode in (CLASSICAL, ATTITUDE) or \
                 self.st[S_INIT] != INIT_RUNNING:
             return True
-        if follow_closed(self.st) or self._fade_ticks * self.dt >= self.FOLLOW_FADE_MAX_S:
+        if follow_closed(self.st) or self._fade_ticks * self.dt >= follow_fade_s(self.design.prm):
             return True
         self.st[S_FOL_FADE] = 1.0
         self._fade_ticks += 1

@@ -80,6 +80,8 @@ PARAMS = Layout("washout parameters", [
     Field("fol_eps2", unit="(rad/s)^2", doc="the measure's floor, squared"),
     Field("fol_kstep", doc="the gain's largest step per tick, dt / follow.open_s"),
     Field("fol_rate", unit="rad/s"), Field("fol_acc", unit="rad/s^2"), Field("fol_jerk", unit="rad/s^3"),
+    Field("fol_acc_brake", unit="rad/s^2", doc="braking: max(fol_acc, the drives' share)"),
+    Field("fol_jerk_brake", unit="rad/s^3", doc="braking: max(fol_jerk, the drives' share)"),
     Field("fol_wn", unit="rad/s"), Field("fol_cut", unit="rad"), Field("fol_close", unit="1/s"),
     Field("fol_lead", unit="s", doc="the fast low-pass's delay, by which its direction is carried ahead"),
 ])
@@ -93,6 +95,7 @@ P_FOL_ON, P_FOL_ALPHA, P_FOL_M_ALPHA, P_FOL_K0, P_FOL_EPS2, P_FOL_KSTEP = PARAMS
     "fol_on", "fol_alpha", "fol_m_alpha", "fol_k0", "fol_eps2", "fol_kstep")
 P_FOL_RATE, P_FOL_ACC, P_FOL_JERK, P_FOL_WN, P_FOL_CUT, P_FOL_CLOSE, P_FOL_LEAD = PARAMS.offsets(
     "fol_rate", "fol_acc", "fol_jerk", "fol_wn", "fol_cut", "fol_close", "fol_lead")
+P_FOL_ACC_BRAKE, P_FOL_JERK_BRAKE = PARAMS.offsets("fol_acc_brake", "fol_jerk_brake")
 N_PARAMS = PARAMS.size
 
 #: State vector; ``_initialise`` zeroes ``st[S_P:S_OM + 3]``, so p, v, a, om stay contiguous
@@ -289,6 +292,8 @@ def _design(cfg: PlatformConfig) -> WashoutDesign:
     prm[P_FOL_RATE] = min(fo.max_rate_rad_s, FOLLOW_DRIVE_SHARE[0] * dr.max_sphere_rate_rad_s)
     prm[P_FOL_ACC] = min(fo.max_accel_rad_s2, FOLLOW_DRIVE_SHARE[1] * dr.max_sphere_accel_rad_s2)
     prm[P_FOL_JERK] = min(fo.max_jerk_rad_s3, FOLLOW_DRIVE_SHARE[2] * dr.max_sphere_jerk_rad_s3)
+    prm[P_FOL_ACC_BRAKE] = max(prm[P_FOL_ACC], FOLLOW_DRIVE_SHARE[1] * dr.max_sphere_accel_rad_s2)
+    prm[P_FOL_JERK_BRAKE] = max(prm[P_FOL_JERK], FOLLOW_DRIVE_SHARE[2] * dr.max_sphere_jerk_rad_s3)
     prm[P_FOL_WN] = fo.track_wn_rad_s
     prm[P_FOL_CUT] = math.radians(fo.cut_deg)
     prm[P_FOL_CLOSE] = fo.close_1_s
@@ -303,10 +308,20 @@ FOLLOW_DRIVE_SHARE = (0.6, 0.5, 0.5)
 CLOSE_FULL, CLOSE_NONE = math.radians(45.0), math.radians(90.0)
 #: The share of the follow's acceleration limit it closes at before a change of mode.
 FADE_ACCEL_SHARE = 0.25
+#: The follow opens not at all below FORCE_NONE g of specific force, fully from FORCE_FULL g.
+FORCE_NONE, FORCE_FULL = 0.3, 0.6
 #: Closed and at rest, the follow's measure runs every this many ticks.
 MEASURE_EVERY = 4.0
 #: Below these the follow counts as closed (a change of mode waits for it) [rad/s, rad/s^2].
 FOLLOW_CLOSED_RATE, FOLLOW_CLOSED_ACCEL = 1e-3, 1e-2
+
+
+def follow_fade_s(prm: np.ndarray) -> float:
+    """The longest the follow takes to close for a change of mode [s]: from its cap at a
+    quarter of the braking acceleration, after the jerk's ramps and the gain's slew, with
+    half a second to spare."""
+    a, j = FADE_ACCEL_SHARE * prm[P_FOL_ACC_BRAKE], prm[P_FOL_JERK_BRAKE]
+    return float(prm[P_FOL_RATE] / a + 2.0 * a / j + prm[P_DT] / prm[P_FOL_KSTEP] + 0.5)
 
 
 def follow_closed(st: np.ndarray) -> bool:
@@ -417,7 +432,10 @@ def _follow_start(f, w, d, om0: float, om1: float, om2: float, st: np.ndarray, p
     wpn = _norm3(wp0, wp1, wp2)
     un = (st[S_FOL_UN], st[S_FOL_UN + 1], st[S_FOL_UN + 2])
     gap = math.acos(min(max(d[0] * un[0] + d[1] * un[1] + d[2] * un[2], -1.0), 1.0))
-    if wpn > 1e-6 and wfn > 1e-6 and gap < CLOSE_FULL:
+    if prm[P_FOL_ON] < 0.5:  # off: nothing is carried into it (a restart as without the follow)
+        st[S_FOL_WF] = st[S_FOL_WF + 1] = st[S_FOL_WF + 2] = 0.0
+        st[S_FOL_TP] = st[S_FOL_TP + 1] = st[S_FOL_TP + 2] = 0.0
+    elif wpn > 1e-6 and wfn > 1e-6 and gap < CLOSE_FULL:
         st[S_FOL_K] = min(wfn / wpn, 1.0)
         st[S_FOL_M] = wf0 * wp0 + wf1 * wp1 + wf2 * wp2
         st[S_FOL_M + 1] = wfn * wfn
@@ -432,6 +450,70 @@ def _at_rest(st: np.ndarray) -> bool:
         if st[S_FOL_WF + i] != 0.0 or st[S_FOL_AF + i] != 0.0 or st[S_FOL_TP + i] != 0.0:
             return False
     return True
+
+
+@compiled_inline
+def _track(t0: float, t1: float, t2: float, st: np.ndarray, prm: np.ndarray, dt: float) -> None:
+    """The followed rate w_f one tick on towards the target w* = t [rad/s], never past it.
+
+    Its rate of change a_f = w_f' moves towards
+        a_d = v + e_hat min(wn |e| / 2, sqrt(J |e|), A),   e = w* - w_f,  v = w*' (fed forward)
+    at 2 wn (a_d - a_f), within J: linear and critically damped at wn near the target, and
+    beyond that on the braking curve of half the jerk (a_f^2 / J <= |e|: what a_f needs to
+    come back to zero at J / 2 is within the error), so that a low jerk limit is braked in
+    time instead of overshot. |a_f| <= A, and |w_f| <= R outright (or no more than it was,
+after a retune lowered R: then it is braked down, not cut). Braking (a_f against
+    w_f) may use the drives' share (A_b, J_b) even where A and J are set lower: a vehicle
+    that stops is not followed on for seconds. Closing for a change of mode: at a quarter
+    of A_b, so that the onset high-pass, fed what the follow gives up, passes little of it."""
+    fade = st[S_FOL_FADE] > 0.5
+    R, A, J = prm[P_FOL_RATE], prm[P_FOL_ACC], prm[P_FOL_JERK]
+    a_was = _norm3(st[S_FOL_AF], st[S_FOL_AF + 1], st[S_FOL_AF + 2])
+    Ab, Jb = prm[P_FOL_ACC_BRAKE], prm[P_FOL_JERK_BRAKE]
+    w0, w1, w2 = st[S_FOL_WF], st[S_FOL_WF + 1], st[S_FOL_WF + 2]
+    f0, f1, f2 = st[S_FOL_AF], st[S_FOL_AF + 1], st[S_FOL_AF + 2]
+    braking = f0 * w0 + f1 * w1 + f2 * w2 < 0.0 or (t0 * w0 + t1 * w1 + t2 * w2) < (w0 * w0 + w1 * w1 + w2 * w2)
+    if fade:
+        A, J = FADE_ACCEL_SHARE * Ab, Jb
+    elif braking:
+        A, J = max(A, Ab), max(J, Jb)
+    # a lower limit than the last tick's (braking ended, a retune) is reached at the jerk
+    # J_b, not in one tick
+    A = max(A, a_was - Jb * dt)
+    v0, v1, v2 = (t0 - st[S_FOL_TP]) / dt, (t1 - st[S_FOL_TP + 1]) / dt, (t2 - st[S_FOL_TP + 2]) / dt
+    st[S_FOL_TP], st[S_FOL_TP + 1], st[S_FOL_TP + 2] = flush(t0), flush(t1), flush(t2)
+    e0, e1, e2 = t0 - w0, t1 - w1, t2 - w2
+    en = _norm3(e0, e1, e2)
+    m = min(0.5 * prm[P_FOL_WN] * en, math.sqrt(J * en), A)
+    k = m / en if en > 1e-12 else 0.0
+    d0, d1, d2 = v0 + k * e0, v1 + k * e1, v2 + k * e2
+    dn = _norm3(d0, d1, d2)
+    if dn > A:
+        c = A / dn
+        d0, d1, d2 = c * d0, c * d1, c * d2
+    kj = 2.0 * prm[P_FOL_WN]
+    j0, j1, j2 = kj * (d0 - f0), kj * (d1 - f1), kj * (d2 - f2)
+    jn = _norm3(j0, j1, j2)
+    if jn > J:
+        c = J / jn
+        j0, j1, j2 = c * j0, c * j1, c * j2
+    f0, f1, f2 = f0 + j0 * dt, f1 + j1 * dt, f2 + j2 * dt
+    fn = _norm3(f0, f1, f2)
+    if fn > A:
+        c = A / fn
+        f0, f1, f2 = c * f0, c * f1, c * f2
+    cap = max(R, _norm3(w0, w1, w2))  # above R after a retune lowered it: braked, not cut
+    w0, w1, w2 = w0 + f0 * dt, w1 + f1 * dt, w2 + f2 * dt
+    wn_ = _norm3(w0, w1, w2)
+    if wn_ > cap:  # outright: at the cap, nothing outward is kept either
+        R = cap
+        c = R / wn_
+        w0, w1, w2 = c * w0, c * w1, c * w2
+        out = (f0 * w0 + f1 * w1 + f2 * w2) / (R * R)
+        if out > 0.0:
+            f0, f1, f2 = f0 - out * w0, f1 - out * w1, f2 - out * w2
+    st[S_FOL_WF], st[S_FOL_WF + 1], st[S_FOL_WF + 2] = flush(w0), flush(w1), flush(w2)
+    st[S_FOL_AF], st[S_FOL_AF + 1], st[S_FOL_AF + 2] = flush(f0), flush(f1), flush(f2)
 
 
 @compiled_inline
@@ -451,8 +533,7 @@ def _follow(f, w, d, st: np.ndarray, prm: np.ndarray, dt: float) -> tuple[float,
         followed   w* = k_s (w_perp - k_close g), less what would carry d further than cut
                    from u, |w*| <= R  (w_perp the vehicle's, on time; g the rotation from d to
                    u carried ahead by the low-pass's delay; the closing fades out from 45 to 90 deg)
-        tracked    w_f'' = wn^2 (w* - w_f) + 2 wn (w*' - w_f'),  |w_f''| <= J, |w_f'| <= A
-                   (w*' by difference over the tick: a ramp is tracked without lag)
+        tracked    within |w_f| <= R, |w_f'| <= A, |w_f''| <= J, w*' fed forward (``_track``)
 
     The averages are taken before the ratio (the nonlinearity), of the fast low-passed w and
     u, so a ratio of noise does not ratchet; the measure is symmetric, so neither a force
@@ -505,6 +586,11 @@ def _follow(f, w, d, st: np.ndarray, prm: np.ndarray, dt: float) -> tuple[float,
     coh = 2.0 * st[S_FOL_M] / (st[S_FOL_M + 1] + st[S_FOL_M + 2] + prm[P_FOL_EPS2])
     k0 = prm[P_FOL_K0]
     kt = min(max((coh - k0) / (1.0 - k0), 0.0), 1.0)
+    # with little force there is little "down" to keep: the vehicle's pilot is nearly
+    # weightless, and following would swing the cockpit's 1 g round them (none below
+    # FORCE_NONE g, all of it from FORCE_FULL g)
+    sf = min(max((n / G0 - FORCE_NONE) / (FORCE_FULL - FORCE_NONE), 0.0), 1.0)
+    kt *= sf * sf * (3.0 - 2.0 * sf)
     if prm[P_FOL_ON] < 0.5 or st[S_FOL_FADE] > 0.5:
         kt = 0.0
     step = prm[P_FOL_KSTEP] * dn
@@ -552,33 +638,8 @@ def _follow(f, w, d, st: np.ndarray, prm: np.ndarray, dt: float) -> tuple[float,
     if tn > prm[P_FOL_RATE]:
         k = prm[P_FOL_RATE] / tn
         t0, t1, t2 = k * t0, k * t1, k * t2
-    # the followed rate tracks the target within its acceleration and jerk
-    wn = prm[P_FOL_WN]
-    v0, v1, v2 = (t0 - st[S_FOL_TP]) / dt, (t1 - st[S_FOL_TP + 1]) / dt, (t2 - st[S_FOL_TP + 2]) / dt
-    vn = _norm3(v0, v1, v2)
-    if vn > prm[P_FOL_ACC]:  # the target's rate, fed forward, no faster than the follow may go
-        k = prm[P_FOL_ACC] / vn
-        v0, v1, v2 = k * v0, k * v1, k * v2
-    st[S_FOL_TP], st[S_FOL_TP + 1], st[S_FOL_TP + 2] = flush(t0), flush(t1), flush(t2)
-    j0 = wn * wn * (t0 - st[S_FOL_WF]) + 2.0 * wn * (v0 - st[S_FOL_AF])
-    j1 = wn * wn * (t1 - st[S_FOL_WF + 1]) + 2.0 * wn * (v1 - st[S_FOL_AF + 1])
-    j2 = wn * wn * (t2 - st[S_FOL_WF + 2]) + 2.0 * wn * (v2 - st[S_FOL_AF + 2])
-    jn = _norm3(j0, j1, j2)
-    if jn > prm[P_FOL_JERK]:
-        k = prm[P_FOL_JERK] / jn
-        j0, j1, j2 = k * j0, k * j1, k * j2
-    b0, b1, b2 = st[S_FOL_AF] + j0 * dt, st[S_FOL_AF + 1] + j1 * dt, st[S_FOL_AF + 2] + j2 * dt
-    bn = _norm3(b0, b1, b2)
-    # closing for a change of mode: slower, so that the onset high-pass, fed what the
-    # follow gives up, passes little of it on (a ramp of slope A leaves it A / (a b))
-    amax = prm[P_FOL_ACC] * (FADE_ACCEL_SHARE if st[S_FOL_FADE] > 0.5 else 1.0)
-    if bn > amax:
-        k = amax / bn
-        b0, b1, b2 = k * b0, k * b1, k * b2
-    st[S_FOL_AF], st[S_FOL_AF + 1], st[S_FOL_AF + 2] = flush(b0), flush(b1), flush(b2)
-    st[S_FOL_WF] = flush(st[S_FOL_WF] + b0 * dt)
-    st[S_FOL_WF + 1] = flush(st[S_FOL_WF + 1] + b1 * dt)
-    st[S_FOL_WF + 2] = flush(st[S_FOL_WF + 2] + b2 * dt)
+    # the followed rate tracks the target within its rate, acceleration and jerk
+    _track(t0, t1, t2, st, prm, dt)
     # what is used: its part about the horizontal axes of this tick's d
     w0, w1, w2 = st[S_FOL_WF], st[S_FOL_WF + 1], st[S_FOL_WF + 2]
     fd = w0 * d[0] + w1 * d[1] + w2 * d[2]
