@@ -306,7 +306,7 @@ class CueingEngine:
         (``washout.FADE_ACCEL_SHARE``), so that the new mode starts from a sphere that no
         longer turns with the vehicle (taken at once, it stepped the commanded rate). It
         waits at most ``washout.follow_fade_s`` (what the closing takes at the design's
-        limits, 2.4 s at the defaults)."""
+        limits, 3.0 s at the defaults)."""
         new_mode, mode = int(p.design.prm[P_MODE]), int(self.design.prm[P_MODE])
         if new_mode not in (CLASSICAL, ATTITUDE) or mode in (CLASSICAL, ATTITUDE) or \
                 self.st[S_INIT] != INIT_RUNNING:

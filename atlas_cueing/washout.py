@@ -294,7 +294,9 @@ def _design(cfg: PlatformConfig) -> WashoutDesign:
     prm[P_FOL_JERK] = min(fo.max_jerk_rad_s3, FOLLOW_DRIVE_SHARE[2] * dr.max_sphere_jerk_rad_s3)
     prm[P_FOL_ACC_BRAKE] = max(prm[P_FOL_ACC], FOLLOW_DRIVE_SHARE[1] * dr.max_sphere_accel_rad_s2)
     prm[P_FOL_JERK_BRAKE] = max(prm[P_FOL_JERK], FOLLOW_DRIVE_SHARE[2] * dr.max_sphere_jerk_rad_s3)
-    prm[P_FOL_WN] = fo.track_wn_rad_s
+    # the tracker's discrete loop rings from wn dt = 0.5 and is unstable from 0.83: kept at a
+    # quarter (at 1 kHz 250 rad/s, above the envelope's 100; at 100 Hz 25 rad/s)
+    prm[P_FOL_WN] = min(fo.track_wn_rad_s, TRACK_WN_DT_MAX / dt)
     prm[P_FOL_CUT] = math.radians(fo.cut_deg)
     prm[P_FOL_CLOSE] = fo.close_1_s
     prm[P_FOL_LEAD] = fo.lp_s
@@ -303,6 +305,8 @@ def _design(cfg: PlatformConfig) -> WashoutDesign:
 
 #: The largest share of the drives' sphere rate, acceleration and jerk the follow takes.
 FOLLOW_DRIVE_SHARE = (0.6, 0.5, 0.5)
+#: The largest wn dt of the follow's tracker.
+TRACK_WN_DT_MAX = 0.25
 #: The follow closes the angle from "up" to the force fully below CLOSE_FULL, not at all
 #: beyond CLOSE_NONE [rad].
 CLOSE_FULL, CLOSE_NONE = math.radians(45.0), math.radians(90.0)
@@ -318,10 +322,11 @@ FOLLOW_CLOSED_RATE, FOLLOW_CLOSED_ACCEL = 1e-3, 1e-2
 
 def follow_fade_s(prm: np.ndarray) -> float:
     """The longest the follow takes to close for a change of mode [s]: from its cap at a
-    quarter of the braking acceleration, after the jerk's ramps and the gain's slew, with
-    half a second to spare."""
+    quarter of the braking acceleration, after the jerk's ramps, the gain's slew and the
+    tracker's linear tail, with half a second to spare."""
     a, j = FADE_ACCEL_SHARE * prm[P_FOL_ACC_BRAKE], prm[P_FOL_JERK_BRAKE]
-    return float(prm[P_FOL_RATE] / a + 2.0 * a / j + prm[P_DT] / prm[P_FOL_KSTEP] + 0.5)
+    # the last term: the tracker's linear tail, e = (e0 + b t) exp(-wn t), to FOLLOW_CLOSED_RATE
+    return float(prm[P_FOL_RATE] / a + 2.0 * a / j + prm[P_DT] / prm[P_FOL_KSTEP] + 0.5 + 12.0 / prm[P_FOL_WN])
 
 
 def follow_closed(st: np.ndarray) -> bool:
@@ -454,25 +459,28 @@ def _at_rest(st: np.ndarray) -> bool:
 
 @compiled_inline
 def _track(t0: float, t1: float, t2: float, st: np.ndarray, prm: np.ndarray, dt: float) -> None:
-    """The followed rate w_f one tick on towards the target w* = t [rad/s], never past it.
+    """The followed rate w_f one tick on towards the target w* = t [rad/s], never past R.
 
     Its rate of change a_f = w_f' moves towards
         a_d = v + e_hat min(wn |e| / 2, sqrt(J |e|), A),   e = w* - w_f,  v = w*' (fed forward)
     at 2 wn (a_d - a_f), within J: linear and critically damped at wn near the target, and
     beyond that on the braking curve of half the jerk (a_f^2 / J <= |e|: what a_f needs to
     come back to zero at J / 2 is within the error), so that a low jerk limit is braked in
-    time instead of overshot. |a_f| <= A, and |w_f| <= R outright (or no more than it was,
-after a retune lowered R: then it is braked down, not cut). Braking (a_f against
-    w_f) may use the drives' share (A_b, J_b) even where A and J are set lower: a vehicle
-    that stops is not followed on for seconds. Closing for a change of mode: at a quarter
-    of A_b, so that the onset high-pass, fed what the follow gives up, passes little of it."""
+    time instead of overshot. The cap R is a target as well: outward, a_d is held to the
+    braking curve to it, and |w_f| <= R outright (or no more than it was, after a retune
+    lowered R: then it is braked down, not cut). |a_f| <= A. Braking (a_f against w_f) may
+    use the drives' share (A_b, J_b) even where A and J are set lower: a vehicle that stops
+    is not followed on for seconds. Closing for a change of mode: at a quarter of A_b, so
+    that the onset high-pass, fed what the follow gives up, passes little of it. (A ramp
+    of the target that stops is passed by about a_f^2 / (2 J): the feedforward is not held
+    to the braking curve; the cap is.)"""
     fade = st[S_FOL_FADE] > 0.5
     R, A, J = prm[P_FOL_RATE], prm[P_FOL_ACC], prm[P_FOL_JERK]
     a_was = _norm3(st[S_FOL_AF], st[S_FOL_AF + 1], st[S_FOL_AF + 2])
     Ab, Jb = prm[P_FOL_ACC_BRAKE], prm[P_FOL_JERK_BRAKE]
     w0, w1, w2 = st[S_FOL_WF], st[S_FOL_WF + 1], st[S_FOL_WF + 2]
     f0, f1, f2 = st[S_FOL_AF], st[S_FOL_AF + 1], st[S_FOL_AF + 2]
-    braking = f0 * w0 + f1 * w1 + f2 * w2 < 0.0 or (t0 * w0 + t1 * w1 + t2 * w2) < (w0 * w0 + w1 * w1 + w2 * w2)
+    braking = f0 * w0 + f1 * w1 + f2 * w2 < 0.0
     if fade:
         A, J = FADE_ACCEL_SHARE * Ab, Jb
     elif braking:
@@ -491,6 +499,17 @@ after a retune lowered R: then it is braked down, not cut). Braking (a_f against
     if dn > A:
         c = A / dn
         d0, d1, d2 = c * d0, c * d1, c * d2
+    # the cap is a target too: outward, no more than the braking curve to it allows (so
+    # that the outright cap below only ever takes off rounding)
+    wm = _norm3(w0, w1, w2)
+    cap = max(R, wm)  # above R after a retune lowered it: braked, not cut
+    if wm > 1e-12:
+        room = cap - wm
+        out = (d0 * w0 + d1 * w1 + d2 * w2) / wm
+        allow = min(0.5 * prm[P_FOL_WN] * room, math.sqrt(J * room))
+        if out > allow:
+            c = (out - allow) / wm
+            d0, d1, d2 = d0 - c * w0, d1 - c * w1, d2 - c * w2
     kj = 2.0 * prm[P_FOL_WN]
     j0, j1, j2 = kj * (d0 - f0), kj * (d1 - f1), kj * (d2 - f2)
     jn = _norm3(j0, j1, j2)
@@ -502,7 +521,6 @@ after a retune lowered R: then it is braked down, not cut). Braking (a_f against
     if fn > A:
         c = A / fn
         f0, f1, f2 = c * f0, c * f1, c * f2
-    cap = max(R, _norm3(w0, w1, w2))  # above R after a retune lowered it: braked, not cut
     w0, w1, w2 = w0 + f0 * dt, w1 + f1 * dt, w2 + f2 * dt
     wn_ = _norm3(w0, w1, w2)
     if wn_ > cap:  # outright: at the cap, nothing outward is kept either

@@ -342,6 +342,48 @@ def test_a_sustained_roll_faster_than_the_sphere_may_turn_is_followed_at_the_lim
     assert eng.clamp_count == 0
 
 
+def test_a_slow_ramp_through_the_cap_is_braked_onto_it():
+    """A world-fixed roll whose rate climbs through R (2.4 rad/s) at 1 rad/s^2 and on to
+    3 rad/s: the followed rate is brought onto its cap on the braking curve, not cut there
+    (cut, its acceleration fell from 1 rad/s^2 to 0 in a tick: 1000 rad/s^3 against J)."""
+    rec = world_fixed_roll(3.0, seconds=8.0, ramp_s=3.0)
+    _, wf, af, _, _, _ = run_ticks(rec, CFG)
+    check_follow_limits(CFG, wf, af)
+    J = max(design(CFG).prm[P_FOL_JERK], design(CFG).prm[P_FOL_JERK_BRAKE])
+    assert rate_of_change(af).max() <= J * (1 + 1e-6)
+
+
+def test_a_retune_that_lowers_the_cap_mid_follow_brakes_the_rate_down():
+    """At 2 rad/s of followed roll the drives' rate limit drops to 1 rad/s (the follow's cap
+    to 0.6): the followed rate comes down at the braking acceleration, not in a tick."""
+    rec = world_fixed_roll(2.0, seconds=8.0)
+    low = with_limits(drives__max_sphere_rate_rad_s=1.0)
+    _, wf, af, _, _, _ = run_ticks(rec, CFG, 5.0, lambda eng: eng.reconfigure(low))
+    d = design(low)
+    assert rate_of_change(wf).max() <= d.prm[P_FOL_ACC_BRAKE] * (1 + 1e-6)
+    assert rate_of_change(af).max() <= 2 * d.prm[P_FOL_JERK_BRAKE] * (1 + 1e-6)
+    assert abs(np.linalg.norm(wf[-1]) - d.prm[P_FOL_RATE]) < 1e-3
+
+
+def test_at_a_control_rate_of_100_hz_the_tracker_settles_without_ringing():
+    """The envelope allows a tracker of 100 rad/s at 100 Hz (wn dt = 1: its discrete loop
+    would be unstable); the design holds wn dt to 0.25, and a sustained roll is followed at
+    a steady rate."""
+    c = with_limits(follow__track_wn_rad_s=100.0)
+    c.rates.control_hz = 100.0
+    rec = world_fixed_roll(1.5, seconds=10.0)
+    eng = CueingEngine(c)
+    wf, j = [], 0
+    for k in range(1000):
+        while j < len(rec) and rec.t[j] <= k * 0.01 + 1e-12:
+            eng.push(rec.t[j], rec.f_B[j], rec.w_B[j], rec.q_NB[j])
+            j += 1
+        eng.tick(k * 0.01)
+        wf.append(eng.st[S_FOL_WF:S_FOL_WF + 3].copy())
+    w = np.linalg.norm(np.array(wf)[500:], axis=1)
+    assert abs(w.mean() - 1.5) < 0.05 and w.std() < 1e-3, (w.mean(), w.std())
+
+
 @settings(max_examples=20, deadline=None)
 @given(st.lists(st.tuples(st.floats(-5.0, 5.0), st.floats(-5.0, 5.0), st.floats(-5.0, 5.0),
                           st.floats(-3 * G0, 3 * G0), st.floats(-3 * G0, 3 * G0), st.floats(-3 * G0, 3 * G0),
@@ -367,7 +409,7 @@ def test_on_random_input_the_follow_keeps_its_limits(segments):
 
 @pytest.mark.parametrize(("recording", "limits"), [
     ("negative_g", {}), ("sustained", {}), ("sustained", {"follow__max_accel_rad_s2": 1.0}),
-    ("sustained", {"drives__max_sphere_jerk_rad_s3": 20.0}),
+    ("sustained", {"drives__max_sphere_jerk_rad_s3": 20.0}), ("sustained", {"follow__track_wn_rad_s": 2.0}),
 ])
 def test_a_change_of_mode_mid_roll_waits_for_the_follow_to_close(recording, limits):
     """At the half roll's peak rate (2.1 rad/s, t = 3.5 s), or in a roll at 1.5 rad/s that
