@@ -309,7 +309,12 @@ def test_run_supervises_killed_stages_restarts_and_resumes_without_a_jump(tmp_pa
         sub = s.declare_subscriber(keys.status(pid, "*"),  # noqa: F841
                                    lambda smp: status.update({json.loads(smp.payload.to_bytes())["stage"]:
                                                               json.loads(smp.payload.to_bytes())}))
-        wait_for(lambda: status.get("kinematics", {}).get("commands_seen", 0) > 3000, 90, "commands flowing")
+        def run_log() -> str:  # on a failure: what the stages said, and the last status of each
+            run.kill()
+            return f"status: {status}\nlog:\n" + (run.communicate(timeout=30)[1] or "")[-8000:]
+
+        wait_for(lambda: status.get("kinematics", {}).get("commands_seen", 0) > 3000, 90, "commands flowing",
+                 detail=run_log)
         victim = status["cueing"]["pid"]
         os.kill(victim, signal.SIGKILL)
         wait_for(lambda: status.get("cueing", {}).get("pid") not in (None, victim), 60, "a new cueing stage")
