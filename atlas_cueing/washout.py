@@ -741,15 +741,16 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
     if preset:
         q = (st[S_Q], st[S_Q + 1], st[S_Q + 2], st[S_Q + 3])
         d = qrotate_inv(q, UP_C)
-        om = qrotate_inv(q, (st[S_OM], st[S_OM + 1], st[S_OM + 2]))
-        if mode == UNLIMITED or mode == MPC:
-            # the follow goes on at the sphere's rate, the onset high-pass steady on the rest
-            _follow_start(f, w, d, om[0], om[1], om[2], st, prm)
+        follows = mode == UNLIMITED or mode == MPC
+        # the follow goes on at the sphere's rate (in the modes that have it), the onset
+        # high-pass steady on the rest
+        om = qrotate_inv(q, (st[S_OM], st[S_OM + 1], st[S_OM + 2])) if follows else (0.0, 0.0, 0.0)
+        _follow_start(f, w, d, om[0], om[1], om[2], st, prm)
+        if follows:
             wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
             for i in range(3):
                 _steady(fb, fa, fz, prm, F_RATE + i, w[i] - wd * d[i] - st[S_FOL_WF + i])
         elif mode == CLASSICAL:
-            _follow_start(f, w, d, 0.0, 0.0, 0.0, st, prm)
             # roll and pitch carried by the tilt state, the heading by a constant offset the
             # yaw washout returns to (shifting the angle filter's state instead to output the
             # heading would ring for seconds at hundreds of times the signal: see ``retune``)
@@ -761,7 +762,6 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
         else:
             # attitude: follow the vehicle's attitude changes 1:1 from where the cockpit is,
             # q_WC = qoff q_NB with qoff = q_WC q_NB^* now
-            _follow_start(f, w, d, 0.0, 0.0, 0.0, st, prm)
             qo = qnormalize(qmul(q, (qv[0], -qv[1], -qv[2], -qv[3])))
             for i in range(4):
                 st[S_QOFF + i] = qo[i]
@@ -778,7 +778,6 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
         r = rotation_between(UP_C, tgt, ROLL_AXIS)
         q = qexp((-r[0], -r[1], -r[2]))
         d = qrotate_inv(q, UP_C)
-        _follow_start(f, w, d, 0.0, 0.0, 0.0, st, prm)
         wd = w[0] * d[0] + w[1] * d[1] + w[2] * d[2]
         for i in range(3):
             wp = w[i] - wd * d[i]
@@ -791,8 +790,7 @@ def _initialise(f, w, qv, st: np.ndarray, fb: np.ndarray, fa: np.ndarray, fz: np
         q = _q_from_euler(st[S_TILT], st[S_TILT + 1], 0.0)
     else:
         q = (qv[0], qv[1], qv[2], qv[3])
-    if mode != UNLIMITED and mode != MPC:
-        _follow_start(f, w, UP_C, 0.0, 0.0, 0.0, st, prm)
+    _follow_start(f, w, qrotate_inv(q, UP_C), 0.0, 0.0, 0.0, st, prm)  # nothing followed yet
     for i in range(4):
         st[S_Q + i] = q[i]
     _steady_translational(f, q, st, fb, fa, fz, prm, mode)
