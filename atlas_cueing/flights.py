@@ -77,8 +77,11 @@ class _Pilot:
 
 
 def fly(aircraft: str, duration_s: float | None = None, sim_hz: float = 120.0,
-        script: tuple[Leg, ...] = JUDGING_SCRIPT) -> VehicleRecording:
-    """Fly ``script`` in JSBSim with ``aircraft`` (trimmed at 1500 m, 100 kt) and record it."""
+        script: tuple[Leg, ...] = JUDGING_SCRIPT, properties: dict[str, np.ndarray] | None = None) -> VehicleRecording:
+    """Fly ``script`` in JSBSim with ``aircraft`` (trimmed at 1500 m, 100 kt) and record it.
+
+    ``properties``: JSBSim property names (e.g. ``fcs/aileron-cmd-norm``), each key's value
+    replaced by its samples, one per recorded sample."""
     from .vehicle_sources import JSBSimVehicle
 
     total = sum(leg.duration_s for leg in script) if duration_s is None else duration_s
@@ -88,10 +91,15 @@ def fly(aircraft: str, duration_s: float | None = None, sim_hz: float = 120.0,
         veh.pilot = pilot  # type: ignore[assignment]
         n = round(total * sim_hz)
         t, f, w, q = np.empty(n), np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 4))
+        extra = {name: np.empty(n) for name in properties or {}}
         for k in range(n):
             veh.fdm["fcs/rudder-cmd-norm"] = pilot.rudder
             s = veh.step()
             t[k], f[k], w[k], q[k] = s.t, s.f_B, s.w_B, s.q_NB
+            for name, col in extra.items():
+                col[k] = veh.fdm[name]
         if veh.resets:
             raise RuntimeError(f"{aircraft}: the flight left the aircraft's envelope ({veh.resets} resets)")
+    if properties is not None:
+        properties.update(extra)
     return VehicleRecording(t=t - t[0], f_B=f, w_B=w, q_NB=q)

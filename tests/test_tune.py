@@ -54,3 +54,22 @@ def test_a_judging_flight_is_recorded_from_jsbsim(tmp_path):
     np.testing.assert_allclose(np.diff(rec.t), 1 / 120.0, rtol=1e-6)
     assert np.abs(np.linalg.norm(rec.f_B, axis=1) - G0).max() < 0.1 * G0
     assert rec.f_B[:, 2].max() < -0.9 * G0
+
+
+def test_a_flight_keeps_the_jsbsim_properties_it_is_asked_for():
+    """A roll-in to 30 deg left: the aileron the autopilot commands is kept sample by sample
+    (full left stick at first: 2 x 0.52 rad of bank error), and the roll acceleration kept
+    with it integrates to the recorded roll rate."""
+    import numpy as np
+
+    from atlas_cueing.flights import Leg, fly
+
+    props = {"fcs/aileron-cmd-norm": np.empty(0), "accelerations/pdot-rad_sec2": np.empty(0)}
+    rec = fly("c172x", script=(Leg(3.0, bank_deg=-30.0),), properties=props)
+    ail, pdot = props["fcs/aileron-cmd-norm"], props["accelerations/pdot-rad_sec2"]
+    assert ail.shape == pdot.shape == (len(rec),)
+    assert np.all(ail[:8] == -1.0) and np.all(np.abs(ail) <= 1.0)
+    p = rec.w_B[:, 0]
+    assert p.min() < -0.2  # it rolls left
+    # the sample's p_dot is the one JSBSim steps p with: p[k + 1] = p[k] + p_dot[k] dt
+    np.testing.assert_allclose(np.diff(p), pdot[:-1] / 120.0, atol=1e-3 * np.abs(np.diff(p)).max())

@@ -1,6 +1,7 @@
 """What any cueing could reach on the roll (or pitch) cue of a recording, and what it takes.
 
-    python tools/roll_cue_bound.py FLIGHT.csv [--axis roll|pitch] [--preview 0,0.25,0.5,1]
+    python tools/roll_cue_bound.py FLIGHT.csv [--axis roll|pitch] [--preview 0,0.25,0.5,1] [--lam 10,1,0.3]
+    python tools/roll_cue_bound.py AIRCRAFT --stick [...]   # fly it in JSBSim, add a stick predictor
 
 A roll cue tilts gravity into the cockpit: the pilot feels a lateral specific force that the
 vehicle's pilot does not, unless the gantry accelerates sideways to cancel it, which its
@@ -29,6 +30,8 @@ can reach", has the numbers and what they mean for the targets.
 from __future__ import annotations
 
 import argparse
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,6 +42,7 @@ from scipy.linalg import expm
 
 from atlas_cueing import filters as flt
 from atlas_cueing.config import default_config
+from atlas_cueing.engine import VehicleRecording
 from atlas_cueing.frames import G0
 from atlas_cueing.mpc import AxisModel, condense
 from atlas_cueing.perception import perceived, vehicle_signals
@@ -54,6 +58,7 @@ class Problem:
     p: np.ndarray        # vehicle body rate about the axis [rad/s]
     fv: np.ndarray       # vehicle specific force along the coupled axis [m/s^2]
     no_cue: float        # RMS of the perceived vehicle rate [rad/s]
+    f_hat: float         # mean magnitude of the vehicle's perceived specific force [m/s^2]
     Ad: np.ndarray
     Bu: np.ndarray       # inputs (alpha, jerk)
     Ed: np.ndarray       # demands (p, f_v)
@@ -63,12 +68,16 @@ class Problem:
 
 
 def problem(path: str, axis: str) -> Problem:
+    return problem_of(read_vehicle_csv(path), axis)
+
+
+def problem_of(rec: VehicleRecording, axis: str) -> Problem:
     cfg = default_config()
     per, lim = cfg.perception, cfg.gantry.limits
-    rec = read_vehicle_csv(path)
     ri, fi = (0, 1) if axis == "roll" else (1, 0)
     t = np.arange(rec.t[0], rec.t[-1], DT)
     vs = vehicle_signals(rec, t)
+    pv = perceived(vs, per, DT)
     Ac, Bc, Cc = flt.state_space(flt.canal(per.canal.tL_s[ri], per.canal.tS_s, per.canal.tA_s))
     Ao, Bo, Co = flt.state_space(flt.otolith(per.otolith.K, per.otolith.tL_s, per.otolith.tS_s, per.otolith.tA_s))
     nc, no = len(Bc), len(Bo)
@@ -94,7 +103,8 @@ def problem(path: str, axis: str) -> Problem:
     Cf[io:io + no] = Co
     g = 1 if axis == "roll" else 0
     return Problem(t=t, p=vs.w[:, ri], fv=vs.f[:, fi],
-                   no_cue=float(np.sqrt(np.mean(perceived(vs, per, DT).w[:, ri] ** 2))),
+                   no_cue=float(np.sqrt(np.mean(pv.w[:, ri] ** 2))),
+                   f_hat=float(np.mean(np.linalg.norm(pv.f, axis=1))),
                    Ad=M[:nx, :nx], Bu=M[:nx, nx:nx + 2], Ed=M[:nx, nx + 2:], Cw=Cw, Cf=Cf,
                    limits=np.array([lim.position_m[g], lim.velocity_m_s[g], lim.acceleration_m_s2[g],
                                     lim.jerk_m_s3[g]]))
@@ -138,9 +148,11 @@ def optimum(pr: Problem, lam: float, w_pos: float) -> dict[str, float]:
     return {**_report(pr, r.x[:(n + 1) * nx].reshape(n + 1, nx)), "status": r.info.status}
 
 
-def receding(pr: Problem, lam: float, w_pos: float, horizon_s: float, preview_s: float) -> dict[str, float]:
+def receding(pr: Problem, lam: float, w_pos: float, horizon_s: float, preview_s: float,
+             predict: Callable[[int, int], np.ndarray] | None = None) -> dict[str, float]:
     """Replan every REPLAN_STEPS over horizon_s, the vehicle known preview_s ahead and held
-    after; the first REPLAN_STEPS of each plan are applied to the true vehicle motion."""
+    after (or, given ``predict(k, N)``, its rate over the horizon from a predictor, the force
+    held); the first REPLAN_STEPS of each plan are applied to the true vehicle motion."""
     nx, N = pr.Ad.shape[0], round(horizon_s / DT)
     Sx, Su, Sd = condense(AxisModel(pr.Ad, pr.Bu, pr.Ed), N)
     Q = np.kron(np.eye(N), _stage_cost(pr, lam, w_pos))
@@ -162,8 +174,12 @@ def receding(pr: Problem, lam: float, w_pos: float, horizon_s: float, preview_s:
     for k in range(len(pr.t)):
         X[k] = x
         if k % REPLAN_STEPS == 0:
-            idx = np.minimum(k + np.minimum(np.arange(N), n_pv), len(pr.t) - 1)
-            free = Sx @ x + Sd @ np.column_stack([pr.p[idx], pr.fv[idx]]).ravel()
+            if predict is None:
+                idx = np.minimum(k + np.minimum(np.arange(N), n_pv), len(pr.t) - 1)
+                rate, force = pr.p[idx], pr.fv[idx]
+            else:
+                rate, force = predict(k, N), np.full(N, pr.fv[k])
+            free = Sx @ x + Sd @ np.column_stack([rate, force]).ravel()
             off = sel @ free
             s.update(q=Su.T @ Q @ free, l=-np.concatenate([bx + off, bu]), u=np.concatenate([bx - off, bu]))
             r = s.solve()
@@ -178,26 +194,71 @@ def receding(pr: Problem, lam: float, w_pos: float, horizon_s: float, preview_s:
     return {**_report(pr, X), "failed_solves": failed}
 
 
+STICK = {"roll": ("fcs/aileron-cmd-norm", "accelerations/pdot-rad_sec2"),
+          "pitch": ("fcs/elevator-cmd-norm", "accelerations/qdot-rad_sec2")}
+
+
+def stick_predictor(aircraft: str, axis: str) -> tuple[Problem, Callable[[int, int], np.ndarray], str]:
+    """Fly the judging flight in JSBSim, keeping the pilot's stick, and predict the body rate
+    from it: the first-order model p' = a p + b delta, fitted by least squares to the whole
+    flight (an optimistic fit: the same flight it predicts), and, with the stick held from
+    now on, p(t + s) = p_ss + (p(t) - p_ss) exp(a s), p_ss = -b delta / a."""
+    from atlas_cueing.flights import fly
+
+    stick, accel = STICK[axis]
+    props: dict[str, np.ndarray] = {stick: np.empty(0), accel: np.empty(0)}
+    rec = fly(aircraft, properties=props)
+    pr = problem_of(rec, axis)
+    i = 0 if axis == "roll" else 1
+    rate = rec.w_B[:, i]
+    (a, b), *_ = np.linalg.lstsq(np.column_stack([rate, props[stick]]), props[accel], rcond=None)
+    fit = 1.0 - np.var(props[accel] - a * rate - b * props[stick]) / np.var(props[accel])
+    delta = np.interp(pr.t, rec.t, props[stick])
+    s = np.arange(round(4.0 / DT)) * DT
+
+    def predict(k: int, N: int) -> np.ndarray:
+        p_ss = -b * delta[k] / a if a < 0.0 else pr.p[k]  # an unstable fit predicts nothing
+        return p_ss + (pr.p[k] - p_ss) * np.exp(min(a, 0.0) * s[:N])
+
+    return pr, predict, f"{axis} rate' = {a:.2f} rate + {b:.2f} stick (R^2 {fit:.2f}, time constant {-1 / a:.2f} s)"
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("flight")
     ap.add_argument("--axis", choices=("roll", "pitch"), default="roll")
-    ap.add_argument("--lam", type=float, default=10.0, help="weight of the perceived force error")
+    ap.add_argument("--lam", default="10", help="weights of the perceived force error, comma-separated: "
+                    "more than one traces the trade-off between the rate and the force error")
     ap.add_argument("--position-weight", type=float, default=0.01)
     ap.add_argument("--horizon", type=float, default=2.0, help="[s]")
     ap.add_argument("--preview", default="0,0.25,0.5,1", help="seconds of the vehicle's future known, comma-separated")
+    ap.add_argument("--no-optimum", action="store_true", help="skip the whole-flight QP")
+    ap.add_argument("--stick", action="store_true",
+                    help="FLIGHT is a JSBSim aircraft: fly the judging flight and add a planner that predicts "
+                         "the rate from the pilot's stick (stick_predictor)")
     a = ap.parse_args(argv)
-    pr = problem(a.flight, a.axis)
-    name = Path(a.flight).stem
-    print(f"{name} {a.axis}: no cue {pr.no_cue:.4f} rad/s")
-    rows = [("optimum (all known)", optimum(pr, a.lam, 0.0))]  # a bound: the limits alone hold the gantry
-    for pv in (float(x) for x in a.preview.split(",")):
-        rows.append((f"causal, preview {pv:g} s", receding(pr, a.lam, a.position_weight, a.horizon, pv)))
-    for label, r in rows:
-        frac = r["rate_error_rms"] / pr.no_cue
-        print(f"  {label:24s} rate error {r['rate_error_rms']:.4f} rad/s ({frac:.2f} of no cue)"
-              f" | force error {r['force_error_rms']:.3f} m/s^2 | tilt <= {r['max_tilt_deg']:.1f} deg,"
-              f" excursion <= {r['max_excursion_m']:.2f} m", flush=True)
+    predict = None
+    if a.stick:
+        pr, predict, fit = stick_predictor(a.flight, a.axis)
+        name = a.flight
+        print(f"{name}: {fit}")
+    else:
+        pr = problem(a.flight, a.axis)
+        name = Path(a.flight).stem
+    print(f"{name} {a.axis}: no cue {pr.no_cue:.4f} rad/s; perceived |f| {pr.f_hat:.2f} m/s^2")
+    for lam in (float(x) for x in a.lam.split(",")):
+        rows = [] if a.no_optimum else [("optimum (all known)", optimum(pr, lam, 0.0))]  # the limits hold the gantry
+        for pv in (float(x) for x in a.preview.split(",")):
+            rows.append((f"causal, preview {pv:g} s", receding(pr, lam, a.position_weight, a.horizon, pv)))
+        if predict is not None:
+            rows.append(("causal, stick predictor", receding(pr, lam, a.position_weight, a.horizon, 0.0, predict)))
+        for label, r in rows:
+            frac = r["rate_error_rms"] / pr.no_cue
+            # the angle between the perceived force vectors that this force error alone makes
+            dir_deg = math.degrees(math.atan2(r["force_error_rms"], pr.f_hat))
+            print(f"  lam {lam:<5g} {label:24s} rate error {r['rate_error_rms']:.4f} rad/s ({frac:.2f} of no cue)"
+                  f" | force error {r['force_error_rms']:.3f} m/s^2 (direction ~{dir_deg:.1f} deg)"
+                  f" | tilt <= {r['max_tilt_deg']:.1f} deg, excursion <= {r['max_excursion_m']:.2f} m", flush=True)
     return 0
 
 
