@@ -313,7 +313,9 @@ def test_run_supervises_killed_stages_restarts_and_resumes_without_a_jump(tmp_pa
             run.kill()
             return f"status: {status}\nlog:\n" + (run.communicate(timeout=30)[1] or "")[-8000:]
 
-        wait_for(lambda: status.get("kinematics", {}).get("commands_seen", 0) > 3000, 90, "commands flowing",
+        # a deadline, not a speed: ~20 s here on a warm numba cache, 76 s on a cold one with the
+        # machine loaded (the supervisor compiles before it starts the stages)
+        wait_for(lambda: status.get("kinematics", {}).get("commands_seen", 0) > 3000, 180, "commands flowing",
                  detail=run_log)
         victim = status["cueing"]["pid"]
         os.kill(victim, signal.SIGKILL)
