@@ -21,7 +21,10 @@ constraints). The cost is sum e_w^2 + lam sum (e_f / (0.4 G0))^2 + a little gant
   the roll error of any cueing at that lateral error (it pre-rolls against a coming roll);
 * ``causal, preview P``: a receding-horizon planner (OSQP) that replans every 0.1 s over
   ``--horizon`` seconds, knowing the vehicle's true p and f_v for the next P seconds and
-  holding them after: P = 0 is what a planner without a predictor can do.
+  holding them after: P = 0 holds the present rate over the horizon;
+* ``causal, decay tau`` (``--decay``): the same planner, the rate predicted to decay from
+  its present value; ``causal, stick predictor`` (``--stick``): predicted from the pilot's
+  stick (:func:`stick_predictor`).
 
 At 20 Hz (the canals and otoliths sit below 10 rad/s); docs/cueing.md, "What a causal cue
 can reach", has the numbers and what they mean for the targets.
@@ -164,7 +167,7 @@ def receding(pr: Problem, lam: float, w_pos: float, horizon_s: float, preview_s:
     s = osqp.OSQP()
     s.setup(sp.triu(sp.csc_matrix(0.5 * (H + H.T)), format="csc"), np.zeros(2 * N),
             sp.csc_matrix(np.vstack([G, np.eye(2 * N)])), -np.concatenate([bx, bu]), np.concatenate([bx, bu]),
-            verbose=False, eps_abs=1e-6, eps_rel=1e-6, max_iter=4000)
+            verbose=False, eps_abs=1e-6, eps_rel=1e-6, max_iter=40000)
     n_pv = round(preview_s / DT)
     x = np.zeros(nx)
     X = np.zeros((len(pr.t), nx))
@@ -200,9 +203,9 @@ STICK = {"roll": ("fcs/aileron-cmd-norm", "accelerations/pdot-rad_sec2"),
 
 def stick_predictor(aircraft: str, axis: str) -> tuple[Problem, Callable[[int, int], np.ndarray], str]:
     """Fly the judging flight in JSBSim, keeping the pilot's stick, and predict the body rate
-    from it: the first-order model p' = a p + b delta, fitted by least squares to the whole
-    flight (an optimistic fit: the same flight it predicts), and, with the stick held from
-    now on, p(t + s) = p_ss + (p(t) - p_ss) exp(a s), p_ss = -b delta / a."""
+    from it: the first-order model p' = a p + b delta + c (c: the trim), fitted by least
+    squares to the whole flight (an optimistic fit: the same flight it predicts), and, with
+    the stick held from now on, p(t + s) = p_ss + (p(t) - p_ss) exp(a s), p_ss = -(b delta + c) / a."""
     from atlas_cueing.flights import fly
 
     stick, accel = STICK[axis]
@@ -211,16 +214,29 @@ def stick_predictor(aircraft: str, axis: str) -> tuple[Problem, Callable[[int, i
     pr = problem_of(rec, axis)
     i = 0 if axis == "roll" else 1
     rate = rec.w_B[:, i]
-    (a, b), *_ = np.linalg.lstsq(np.column_stack([rate, props[stick]]), props[accel], rcond=None)
-    fit = 1.0 - np.var(props[accel] - a * rate - b * props[stick]) / np.var(props[accel])
+    M = np.column_stack([rate, props[stick], np.ones_like(rate)])
+    (a, b, c), *_ = np.linalg.lstsq(M, props[accel], rcond=None)
+    fit = 1.0 - np.var(props[accel] - M @ np.array([a, b, c])) / np.var(props[accel])
     delta = np.interp(pr.t, rec.t, props[stick])
     s = np.arange(round(4.0 / DT)) * DT
 
     def predict(k: int, N: int) -> np.ndarray:
-        p_ss = -b * delta[k] / a if a < 0.0 else pr.p[k]  # an unstable fit predicts nothing
+        p_ss = -(b * delta[k] + c) / a if a < 0.0 else pr.p[k]  # an unstable fit predicts nothing
         return p_ss + (pr.p[k] - p_ss) * np.exp(min(a, 0.0) * s[:N])
 
-    return pr, predict, f"{axis} rate' = {a:.2f} rate + {b:.2f} stick (R^2 {fit:.2f}, time constant {-1 / a:.2f} s)"
+    return pr, predict, (f"{axis} rate' = {a:.2f} rate + {b:.2f} stick + {c:.3f} (R^2 {fit:.2f}, "
+                         f"time constant {-1 / a:.2f} s)")
+
+
+def decay_predictor(pr: Problem, tau_s: float) -> Callable[[int, int], np.ndarray]:
+    """No data at all: the rate now, decaying to nothing with tau_s, p(t + s) = p(t) exp(-s / tau)
+    (a pilot rolls into a bank and stops)."""
+    s = np.arange(round(4.0 / DT)) * DT
+
+    def predict(k: int, N: int) -> np.ndarray:
+        return pr.p[k] * np.exp(-s[:N] / tau_s)
+
+    return predict
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -233,6 +249,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--horizon", type=float, default=2.0, help="[s]")
     ap.add_argument("--preview", default="0,0.25,0.5,1", help="seconds of the vehicle's future known, comma-separated")
     ap.add_argument("--no-optimum", action="store_true", help="skip the whole-flight QP")
+    ap.add_argument("--decay", default="", help="time constants [s], comma-separated: add a planner that "
+                    "predicts the rate decaying from its present value (decay_predictor)")
     ap.add_argument("--stick", action="store_true",
                     help="FLIGHT is a JSBSim aircraft: fly the judging flight and add a planner that predicts "
                          "the rate from the pilot's stick (stick_predictor)")
@@ -252,13 +270,17 @@ def main(argv: list[str] | None = None) -> int:
             rows.append((f"causal, preview {pv:g} s", receding(pr, lam, a.position_weight, a.horizon, pv)))
         if predict is not None:
             rows.append(("causal, stick predictor", receding(pr, lam, a.position_weight, a.horizon, 0.0, predict)))
+        for tau in (float(x) for x in a.decay.split(",") if x):
+            rows.append((f"causal, decay {tau:g} s", receding(pr, lam, a.position_weight, a.horizon, 0.0,
+                                                              decay_predictor(pr, tau))))
         for label, r in rows:
             frac = r["rate_error_rms"] / pr.no_cue
             # the angle between the perceived force vectors that this force error alone makes
             dir_deg = math.degrees(math.atan2(r["force_error_rms"], pr.f_hat))
             print(f"  lam {lam:<5g} {label:24s} rate error {r['rate_error_rms']:.4f} rad/s ({frac:.2f} of no cue)"
                   f" | force error {r['force_error_rms']:.3f} m/s^2 (direction ~{dir_deg:.1f} deg)"
-                  f" | tilt <= {r['max_tilt_deg']:.1f} deg, excursion <= {r['max_excursion_m']:.2f} m", flush=True)
+                  f" | tilt <= {r['max_tilt_deg']:.1f} deg, excursion <= {r['max_excursion_m']:.2f} m"
+                  + (f" | {r['failed_solves']} failed solves" if r.get("failed_solves") else ""), flush=True)
     return 0
 
 
