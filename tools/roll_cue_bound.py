@@ -147,7 +147,7 @@ def optimum(pr: Problem, lam: float, w_pos: float) -> dict[str, float]:
     s.setup(sp.triu(Pm, format="csc"), np.zeros(nz), sp.vstack([Aeq, sel]).tocsc(),
             np.concatenate([beq, -bx]), np.concatenate([beq, bx]), verbose=False, eps_abs=1e-5, eps_rel=1e-5,
             max_iter=50000, polishing=False)
-    r = s.solve()
+    r = s.solve(raise_error=False)
     return {**_report(pr, r.x[:(n + 1) * nx].reshape(n + 1, nx)), "status": r.info.status}
 
 
@@ -185,7 +185,7 @@ def receding(pr: Problem, lam: float, w_pos: float, horizon_s: float, preview_s:
             free = Sx @ x + Sd @ np.column_stack([rate, force]).ravel()
             off = sel @ free
             s.update(q=Su.T @ Q @ free, l=-np.concatenate([bx + off, bu]), u=np.concatenate([bx - off, bu]))
-            r = s.solve()
+            r = s.solve(raise_error=False)
             if r.info.status in ("solved", "solved inaccurate"):
                 plan = r.x.reshape(N, 2)
             else:  # keep following the last plan
