@@ -293,7 +293,7 @@ def test_run_supervises_killed_stages_restarts_and_resumes_without_a_jump(tmp_pa
     from atlas_cueing_services.runner import free_ports
 
     run = subprocess.Popen([sys.executable, "-m", "atlas_cueing_services", "run", "--config", str(cfg_path),
-                            "--duration", "60", "--record", str(rec_dir), "--state-dir", str(tmp_path / "state"),
+                            "--duration", "400", "--record", str(rec_dir), "--state-dir", str(tmp_path / "state"),
                             "--api-port", str(free_ports(1)[0])],
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -314,18 +314,23 @@ def test_run_supervises_killed_stages_restarts_and_resumes_without_a_jump(tmp_pa
             return f"status: {status}\nlog:\n" + (run.communicate(timeout=30)[1] or "")[-8000:]
 
         # a deadline, not a speed: ~20 s here on a warm numba cache, 76 s on a cold one with the
-        # machine loaded (the supervisor compiles before it starts the stages)
+        # machine loaded (the supervisor compiles before it starts the stages). The run's own
+        # --duration is only a backstop (the test ends it with SIGINT): it must outlast every wait
         wait_for(lambda: status.get("kinematics", {}).get("commands_seen", 0) > 3000, 180, "commands flowing",
                  detail=run_log)
         victim = status["cueing"]["pid"]
         os.kill(victim, signal.SIGKILL)
-        wait_for(lambda: status.get("cueing", {}).get("pid") not in (None, victim), 60, "a new cueing stage")
+        wait_for(lambda: status.get("cueing", {}).get("pid") not in (None, victim), 120, "a new cueing stage",
+                 detail=run_log)
         seen = status["kinematics"]["commands_seen"]
-        wait_for(lambda: status["kinematics"]["commands_seen"] > seen + 3000, 60, "commands flowing again")
+        wait_for(lambda: status["kinematics"]["commands_seen"] > seen + 3000, 120, "commands flowing again",
+                 detail=run_log)
         victim = status["kinematics"]["pid"]
         os.kill(victim, signal.SIGKILL)
-        wait_for(lambda: status.get("kinematics", {}).get("pid") not in (None, victim), 60, "a new kinematics stage")
-        wait_for(lambda: status["kinematics"].get("commands_seen", 0) > 3000, 60, "commands flowing at the new drives")
+        wait_for(lambda: status.get("kinematics", {}).get("pid") not in (None, victim), 120, "a new kinematics stage",
+                 detail=run_log)
+        wait_for(lambda: status["kinematics"].get("commands_seen", 0) > 3000, 120,
+                 "commands flowing at the new drives", detail=run_log)
         s.close()
         run.send_signal(signal.SIGINT)
         out, err = run.communicate(timeout=30)
