@@ -197,6 +197,11 @@ def receding(pr: Problem, lam: float, w_pos: float, horizon_s: float, preview_s:
     return {**_report(pr, X), "failed_solves": failed}
 
 
+def _relax(p0: float, p_ss: float, a: float, N: int) -> np.ndarray:
+    """p over N steps from p0 toward p_ss at the rate a <= 0 [1/s]: p_ss + (p0 - p_ss) exp(a s)."""
+    return p_ss + (p0 - p_ss) * np.exp(a * np.arange(N) * DT)
+
+
 STICK = {"roll": ("fcs/aileron-cmd-norm", "accelerations/pdot-rad_sec2"),
           "pitch": ("fcs/elevator-cmd-norm", "accelerations/qdot-rad_sec2")}
 
@@ -218,11 +223,10 @@ def stick_predictor(aircraft: str, axis: str) -> tuple[Problem, Callable[[int, i
     (a, b, c), *_ = np.linalg.lstsq(M, props[accel], rcond=None)
     fit = 1.0 - np.var(props[accel] - M @ np.array([a, b, c])) / np.var(props[accel])
     delta = np.interp(pr.t, rec.t, props[stick])
-    s = np.arange(round(4.0 / DT)) * DT
 
     def predict(k: int, N: int) -> np.ndarray:
         p_ss = -(b * delta[k] + c) / a if a < 0.0 else pr.p[k]  # an unstable fit predicts nothing
-        return p_ss + (pr.p[k] - p_ss) * np.exp(min(a, 0.0) * s[:N])
+        return _relax(pr.p[k], p_ss, min(a, 0.0), N)
 
     return pr, predict, (f"{axis} rate' = {a:.2f} rate + {b:.2f} stick + {c:.3f} (R^2 {fit:.2f}, "
                          f"time constant {-1 / a:.2f} s)")
@@ -231,10 +235,8 @@ def stick_predictor(aircraft: str, axis: str) -> tuple[Problem, Callable[[int, i
 def decay_predictor(pr: Problem, tau_s: float) -> Callable[[int, int], np.ndarray]:
     """No data at all: the rate now, decaying to nothing with tau_s, p(t + s) = p(t) exp(-s / tau)
     (a pilot rolls into a bank and stops)."""
-    s = np.arange(round(4.0 / DT)) * DT
-
     def predict(k: int, N: int) -> np.ndarray:
-        return pr.p[k] * np.exp(-s[:N] / tau_s)
+        return _relax(pr.p[k], 0.0, -1.0 / tau_s, N)
 
     return predict
 
