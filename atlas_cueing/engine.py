@@ -223,7 +223,7 @@ class CueingEngine:
     def tick(self, tau: float) -> np.ndarray:
         """Motion command row for control time tau [s] (layout ``washout.COMMAND_FIELDS``
         then wheel speeds); the returned array is reused by the next tick."""
-        if self.pending is not None and not self.blending and self._follow_let_go(self.pending):
+        if self.pending is not None and self._may_swap(self.pending):
             self._swap(self.pending)
         m = self.mpc
         if m is not None:
@@ -296,8 +296,12 @@ class CueingEngine:
         if p.cfg.rates.control_hz != self.cfg.rates.control_hz:
             raise ValueError("rates.control_hz changes only with a restart")
         self.pending = p
-        if not self.blending and self._follow_let_go(p):
+        if self._may_swap(p):
             self._swap(p)
+
+    def _may_swap(self, p: PreparedConfig) -> bool:
+        """A pending change is taken once no blend runs and the follow lets go."""
+        return not self.blending and self._follow_let_go(p)
 
 
     def _follow_let_go(self, p: PreparedConfig) -> bool:

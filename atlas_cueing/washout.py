@@ -80,8 +80,8 @@ PARAMS = Layout("washout parameters", [
     Field("fol_eps2", unit="(rad/s)^2", doc="the measure's floor, squared"),
     Field("fol_kstep", doc="the gain's largest step per tick, dt / follow.open_s"),
     Field("fol_rate", unit="rad/s"), Field("fol_acc", unit="rad/s^2"), Field("fol_jerk", unit="rad/s^3"),
-    Field("fol_acc_brake", unit="rad/s^2", doc="braking: max(fol_acc, the drives' share)"),
-    Field("fol_jerk_brake", unit="rad/s^3", doc="braking: max(fol_jerk, the drives' share)"),
+    Field("fol_acc_brake", unit="rad/s^2", doc="braking: the drives' share (fol_acc is at most this)"),
+    Field("fol_jerk_brake", unit="rad/s^3", doc="braking: the drives' share (fol_jerk is at most this)"),
     Field("fol_wn", unit="rad/s"), Field("fol_cut", unit="rad"), Field("fol_close", unit="1/s"),
     Field("fol_lead", unit="s", doc="the fast low-pass's delay, by which its direction is carried ahead"),
 ])
@@ -179,7 +179,10 @@ def design(cfg: PlatformConfig) -> WashoutDesign:
     """Design and discretise every washout filter of ``cfg`` at the control rate (a copy of
     a recent design of the same ``cueing``, ``gantry`` and control rate when there is one)."""
     key = json.dumps([cfg.cueing.model_dump(mode="json"), cfg.gantry.model_dump(mode="json"),
-                      cfg.perception.model_dump(mode="json"), cfg.drives.model_dump(mode="json"), cfg.rates.control_hz],
+                      cfg.perception.model_dump(mode="json"), cfg.rates.control_hz,
+                      # what the follow takes of the drives (``FOLLOW_DRIVE_SHARE``)
+                      [cfg.drives.max_sphere_rate_rad_s, cfg.drives.max_sphere_accel_rad_s2,
+                       cfg.drives.max_sphere_jerk_rad_s3]],
                      sort_keys=True)
     with _DESIGNS_LOCK:
         d = _DESIGNS.get(key)
@@ -290,10 +293,11 @@ def _design(cfg: PlatformConfig) -> WashoutDesign:
     prm[P_FOL_EPS2] = fo.floor_rad_s ** 2
     prm[P_FOL_KSTEP] = dt / fo.open_s
     prm[P_FOL_RATE] = min(fo.max_rate_rad_s, FOLLOW_DRIVE_SHARE[0] * dr.max_sphere_rate_rad_s)
-    prm[P_FOL_ACC] = min(fo.max_accel_rad_s2, FOLLOW_DRIVE_SHARE[1] * dr.max_sphere_accel_rad_s2)
-    prm[P_FOL_JERK] = min(fo.max_jerk_rad_s3, FOLLOW_DRIVE_SHARE[2] * dr.max_sphere_jerk_rad_s3)
-    prm[P_FOL_ACC_BRAKE] = max(prm[P_FOL_ACC], FOLLOW_DRIVE_SHARE[1] * dr.max_sphere_accel_rad_s2)
-    prm[P_FOL_JERK_BRAKE] = max(prm[P_FOL_JERK], FOLLOW_DRIVE_SHARE[2] * dr.max_sphere_jerk_rad_s3)
+    # braking at the drives' share, whatever the follow's own (lower) limits
+    prm[P_FOL_ACC_BRAKE] = FOLLOW_DRIVE_SHARE[1] * dr.max_sphere_accel_rad_s2
+    prm[P_FOL_JERK_BRAKE] = FOLLOW_DRIVE_SHARE[2] * dr.max_sphere_jerk_rad_s3
+    prm[P_FOL_ACC] = min(fo.max_accel_rad_s2, prm[P_FOL_ACC_BRAKE])
+    prm[P_FOL_JERK] = min(fo.max_jerk_rad_s3, prm[P_FOL_JERK_BRAKE])
     # the tracker's discrete loop rings from wn dt = 0.5 and is unstable from 0.83: kept at a
     # quarter (at 1 kHz 250 rad/s, above the envelope's 100; at 100 Hz 25 rad/s)
     prm[P_FOL_WN] = min(fo.track_wn_rad_s, TRACK_WN_DT_MAX / dt)
@@ -483,8 +487,8 @@ def _track(t0: float, t1: float, t2: float, st: np.ndarray, prm: np.ndarray, dt:
     braking = f0 * w0 + f1 * w1 + f2 * w2 < 0.0
     if fade:
         A, J = FADE_ACCEL_SHARE * Ab, Jb
-    elif braking:
-        A, J = max(A, Ab), max(J, Jb)
+    elif braking:  # the own limits are at most these
+        A, J = Ab, Jb
     # a lower limit than the last tick's (braking ended, a retune) is reached at the jerk
     # J_b, not in one tick
     A = max(A, a_was - Jb * dt)
